@@ -1,0 +1,67 @@
+"""The three networks of a run, built from its config and schedule, with their normalizer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from mdd.config import Config
+from mdd.diffusion import DDPM, EMA, VPSDE
+from mdd.models import DiTPlanner, HorizonCritic, InverseDynamicsMLP
+from mdd.schedule import Schedule
+
+
+@dataclass
+class Normalizer:
+    state_mean: torch.Tensor
+    state_std: torch.Tensor
+    value_min: float
+    value_max: float
+
+    def normalize(self, states: torch.Tensor) -> torch.Tensor:
+        return (states - self.state_mean) / self.state_std
+
+    def denormalize(self, states: torch.Tensor) -> torch.Tensor:
+        return states * self.state_std + self.state_mean
+
+    def state_dict(self) -> dict:
+        return {"state_mean": self.state_mean, "state_std": self.state_std,
+                "value_min": self.value_min, "value_max": self.value_max}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "Normalizer":
+        return cls(state["state_mean"].float(), state["state_std"].float(),
+                   float(state["value_min"]), float(state["value_max"]))
+
+
+class Agent:
+    def __init__(self, cfg: Config, schedule: Schedule, obs_dim: int, act_dim: int, device: str = "cpu"):
+        self.cfg, self.schedule = cfg, schedule
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        offsets = torch.as_tensor(schedule.offsets)
+        p, c, i = cfg.planner, cfg.critic, cfg.invdyn
+        self.planner = DiTPlanner(obs_dim, offsets, p.d_model, p.depth, p.cond_dim, p.time_embedding).to(device)
+        self.critic = HorizonCritic(obs_dim, offsets, c.d_model, c.depth, p.time_embedding).to(device)
+        self.invdyn = InverseDynamicsMLP(act_dim, 2 * obs_dim, i.hidden, i.layers, i.emb_dim).to(device)
+        self.planner_ema = EMA(self.planner, p.ema)
+        self.invdyn_ema = EMA(self.invdyn, i.ema)
+        self.sde = VPSDE()
+        self.ddpm = DDPM(i.steps)
+
+    def parameter_counts(self) -> dict[str, int]:
+        count = lambda m: sum(x.numel() for x in m.parameters())
+        return {"params/planner": count(self.planner), "params/critic": count(self.critic),
+                "params/invdyn": count(self.invdyn)}
+
+    def state_dict(self) -> dict:
+        return {"planner": self.planner.state_dict(), "planner_ema": self.planner_ema.state_dict(),
+                "critic": self.critic.state_dict(), "invdyn": self.invdyn.state_dict(),
+                "invdyn_ema": self.invdyn_ema.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.planner.load_state_dict(state["planner"])
+        self.planner_ema.load_state_dict(state["planner_ema"])
+        self.critic.load_state_dict(state["critic"])
+        self.invdyn.load_state_dict(state["invdyn"])
+        self.invdyn_ema.load_state_dict(state["invdyn_ema"])

@@ -1,0 +1,220 @@
+"""Typed configuration with named profiles.
+
+A run's configuration is built in layers: the dataclass defaults, then a profile (a named set
+of dotted overrides), then the task's own adjustments for that profile (e.g. AntMaze's deeper
+DiT), then the user's ``--set section.key=value`` overrides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, get_type_hints
+
+from mdd.errors import ConfigError
+
+
+@dataclass
+class PlannerConfig:
+    d_model: int = 256
+    depth: int = 2
+    cond_dim: int = 128  # width of the noise-level (condition) embedding
+    time_embedding: str = "index"  # "index" (DV) or "offset" (each token's real time offset)
+    lr: float = 2e-4
+    ema: float = 0.9999
+
+
+@dataclass
+class CriticConfig:
+    d_model: int = 256
+    depth: int = 2
+    lr: float = 3e-4
+
+
+@dataclass
+class InvDynConfig:
+    hidden: int = 256
+    layers: int = 3
+    emb_dim: int = 64
+    steps: int = 10  # DDPM steps
+    temperature: float = 0.5
+    lr: float = 3e-4
+    ema: float = 0.995
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 1_000_000
+    batch_size: int = 128
+    seed: int = 0
+    threads: int = 0  # torch intra-op threads; 0 leaves torch's default
+    device: str = "cpu"
+    log_every: int = 1000
+    checkpoint_every: int = 50_000
+
+
+@dataclass
+class PlanConfig:
+    candidates: int = 50  # MCSS candidate plans per environment
+    sampling_steps: int = 20  # DDIM steps
+    temperature: float = 1.0
+    num_envs: int = 50  # environments stepped in parallel during evaluation
+
+
+@dataclass
+class Config:
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    invdyn: InvDynConfig = field(default_factory=InvDynConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    plan: PlanConfig = field(default_factory=PlanConfig)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return dataclasses.asdict(self)
+
+    def flat(self) -> dict[str, Any]:
+        return {f"{s}.{k}": v for s, sec in self.to_dict().items() for k, v in sec.items()}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, dict[str, Any]]) -> "Config":
+        cfg = cls()
+        apply_overrides(cfg, {f"{s}.{k}": v for s, sec in data.items() for k, v in sec.items()})
+        return cfg
+
+
+# A profile is only overrides: the defaults above are DV's published settings ("paper").
+PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {
+        "planner.d_model": 128,
+        "planner.lr": 3e-4,
+        "planner.ema": 0.999,
+        "critic.d_model": 128,
+        "invdyn.hidden": 256,
+        "train.steps": 6000,
+        "train.batch_size": 64,
+        "train.threads": 2,
+        "train.log_every": 200,
+        "train.checkpoint_every": 1000,
+        "plan.candidates": 16,
+        "plan.sampling_steps": 10,
+        "plan.num_envs": 20,
+    },
+    "smoke": {
+        "planner.d_model": 32,
+        "planner.depth": 1,
+        "planner.cond_dim": 16,
+        "planner.ema": 0.9,
+        "critic.d_model": 32,
+        "critic.depth": 1,
+        "invdyn.hidden": 32,
+        "invdyn.emb_dim": 16,
+        "invdyn.steps": 4,
+        "train.steps": 20,
+        "train.batch_size": 16,
+        "train.threads": 1,
+        "train.log_every": 5,
+        "train.checkpoint_every": 10,
+        "plan.candidates": 4,
+        "plan.sampling_steps": 3,
+        "plan.num_envs": 2,
+    },
+}
+
+
+def _coerce(key: str, value: Any, typ: type) -> Any:
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            if typ is bool:
+                if text.lower() in {"1", "true", "yes", "on"}:
+                    return True
+                if text.lower() in {"0", "false", "no", "off"}:
+                    return False
+                raise ValueError
+            if typ is int:
+                try:
+                    return int(text)
+                except ValueError:
+                    number = float(text)  # accepts 1e6
+                    if not number.is_integer():
+                        raise
+                    return int(number)
+            if typ is float:
+                return float(text)
+            return text
+        except ValueError:
+            raise ConfigError(f"config value {key}={value!r} is not a valid {typ.__name__}") from None
+    if typ is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if typ is int and isinstance(value, float) and value.is_integer():
+        return int(value)
+    if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
+        raise ConfigError(f"config value {key}={value!r} is not a valid {typ.__name__}")
+    return value
+
+
+def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
+    for key, value in overrides.items():
+        section_name, _, name = key.partition(".")
+        section = getattr(cfg, section_name, None)
+        if not dataclasses.is_dataclass(section) or not name:
+            sections = ", ".join(f.name for f in dataclasses.fields(cfg))
+            raise ConfigError(f"unknown config key {key!r}: sections are {sections}")
+        hints = get_type_hints(type(section))
+        if name not in hints:
+            known = ", ".join(hints)
+            raise ConfigError(f"unknown config key {key!r}: {section_name} has {known}")
+        setattr(section, name, _coerce(key, value, hints[name]))
+    _check(cfg)
+    return cfg
+
+
+def _check(cfg: Config) -> None:
+    positive = {
+        "planner.d_model": cfg.planner.d_model, "planner.depth": cfg.planner.depth,
+        "critic.d_model": cfg.critic.d_model, "critic.depth": cfg.critic.depth,
+        "invdyn.hidden": cfg.invdyn.hidden, "invdyn.steps": cfg.invdyn.steps,
+        "train.steps": cfg.train.steps, "train.batch_size": cfg.train.batch_size,
+        "plan.candidates": cfg.plan.candidates, "plan.sampling_steps": cfg.plan.sampling_steps,
+        "plan.num_envs": cfg.plan.num_envs,
+        "train.log_every": cfg.train.log_every, "train.checkpoint_every": cfg.train.checkpoint_every,
+    }
+    for key, value in positive.items():
+        if value < 1:
+            raise ConfigError(f"config value {key}={value} must be >= 1")
+    for key, d in {"planner.d_model": cfg.planner.d_model, "critic.d_model": cfg.critic.d_model}.items():
+        if d % 32:
+            raise ConfigError(f"config value {key}={d} must be a multiple of 32 (heads = d_model/64)")
+    if cfg.planner.time_embedding not in {"index", "offset"}:
+        raise ConfigError(
+            f"config value planner.time_embedding={cfg.planner.time_embedding!r}: use 'index' or 'offset'"
+        )
+    for key, v in {"planner.ema": cfg.planner.ema, "invdyn.ema": cfg.invdyn.ema}.items():
+        if not 0.0 <= v < 1.0:
+            raise ConfigError(f"config value {key}={v} must be in [0, 1)")
+
+
+def parse_set_args(items: list[str] | None) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"override {item!r} is not of the form section.key=value")
+        out[key.strip()] = value
+    return out
+
+
+def resolve(profile: str, task_overrides: dict[str, Any] | None = None,
+            overrides: dict[str, Any] | None = None) -> Config:
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown profile {profile!r}: choose one of {', '.join(PROFILES)}")
+    cfg = Config()
+    apply_overrides(cfg, PROFILES[profile])
+    apply_overrides(cfg, task_overrides or {})
+    apply_overrides(cfg, overrides or {})
+    return cfg

@@ -1,0 +1,95 @@
+"""Evaluate a trained run under its task's protocol and report normalized scores."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mdd import checkpoint, tracking
+from mdd.agent import Agent, Normalizer
+from mdd.config import Config
+from mdd.planner import MCSSPlanner
+from mdd.schedule import Schedule
+from mdd.tasks import get_task
+
+EVAL_FILE = "eval.json"
+
+
+@dataclass
+class EvalResult:
+    task: str
+    schedule: str
+    episodes: int
+    normalized_mean: float
+    normalized_se: float
+    raw_mean: float
+    raw_se: float
+    ref_random: float
+    ref_expert: float
+    seconds: float
+    seed: int
+    step: int
+    normalized: list[float]
+
+    def summary(self) -> str:
+        return (f"{self.task} {self.schedule}: normalized {self.normalized_mean:.1f} ± {self.normalized_se:.1f} "
+                f"(raw {self.raw_mean:.1f} ± {self.raw_se:.1f}; {self.episodes} episodes, "
+                f"step {self.step}, {self.seconds:.0f} s)")
+
+
+def _se(x: np.ndarray) -> float:
+    return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | None = None,
+                 device: str = "cpu") -> tuple[MCSSPlanner, dict]:
+    state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
+    task = get_task(state["task"])
+    cfg = Config.from_dict(json.loads(state["config"]))
+    if overrides:
+        from mdd.config import apply_overrides
+
+        apply_overrides(cfg, overrides)
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+    schedule = Schedule.parse(state["schedule"])
+    agent = Agent(cfg, schedule, task.obs_dim, task.act_dim, device=device)
+    agent.load_state_dict(state["agent"])
+    planner = MCSSPlanner(agent, Normalizer.from_state(state["normalizer"]), task.rebase_dims, seed, device)
+    return planner, state
+
+
+def evaluate(run_dir: str | os.PathLike, episodes: int = 20, seed: int = 0, num_envs: int | None = None,
+             overrides: dict | None = None, progress: bool = True, track: bool = True) -> EvalResult:
+    planner, state = load_planner(run_dir, seed, overrides)
+    task = get_task(state["task"])
+    ref = task.reference_scores()
+    start = time.perf_counter()
+    raw = task.run_episodes(planner, episodes, seed=seed, num_envs=num_envs or planner.agent.cfg.plan.num_envs,
+                            progress=progress)
+    normalized = np.asarray(ref.normalize(raw), dtype=float)
+    result = EvalResult(
+        task=task.name, schedule=state["schedule"], episodes=episodes,
+        normalized_mean=float(normalized.mean()), normalized_se=_se(normalized),
+        raw_mean=float(raw.mean()), raw_se=_se(raw), ref_random=ref.random, ref_expert=ref.expert,
+        seconds=time.perf_counter() - start, seed=seed, step=int(state["step"]),
+        normalized=[float(x) for x in normalized],
+    )
+    path = Path(run_dir) / EVAL_FILE
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(asdict(result), indent=2))
+    os.replace(tmp, path)
+    run_id = state.get("mlflow_run_id")
+    if track and run_id:
+        tracking.log_to_run(run_id, {"eval/normalized_mean": result.normalized_mean,
+                                     "eval/normalized_se": result.normalized_se,
+                                     "eval/raw_mean": result.raw_mean, "eval/episodes": episodes,
+                                     "eval/seconds": result.seconds})
+    return result

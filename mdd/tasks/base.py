@@ -1,0 +1,92 @@
+"""What every task provides: its environment, data, evaluation protocol and reference scores."""
+
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from mdd.data.storage import Dataset
+from mdd.data.windows import ValueSpec
+from mdd.paths import data_dir
+from mdd.schedule import Schedule
+
+# A policy maps a batch of observations (n, obs_dim) to actions (n, act_dim).
+Policy = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class ReferenceScores:
+    """Raw scores that normalize to 0 (random policy) and 100 (expert)."""
+
+    random: float
+    expert: float
+    episodes: int
+
+    def normalize(self, raw: np.ndarray | float) -> np.ndarray | float:
+        return 100.0 * (np.asarray(raw) - self.random) / (self.expert - self.random)
+
+
+@dataclass(frozen=True)
+class Task(ABC):
+    name: str
+    domain: str
+    obs_dim: int
+    act_dim: int
+    horizon: int  # DV's H for the domain
+    dv_stride: int  # DV's uniform jump for the domain
+    episode_steps: int  # evaluation episode length
+    max_span: int  # longest planning span a schedule may have
+    value: ValueSpec
+    default_dataset_size: int
+    rebase_dims: tuple[int, ...] = ()
+    paper_schedule: str | None = None  # the paper's MDD schedule for the domain, if it gives one
+    # Per-profile config overrides (e.g. {"paper": {"plan.candidates": 150}}).
+    profile_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def dv_schedule(self) -> Schedule:
+        return Schedule.uniform(self.dv_stride, self.horizon)
+
+    def validate_schedule(self, schedule: Schedule | str) -> Schedule:
+        return Schedule.parse(schedule).validate(horizon=self.horizon, max_span=self.max_span)
+
+    def overrides_for(self, profile: str) -> dict[str, Any]:
+        return dict(self.profile_overrides.get(profile, {}))
+
+    def default_dataset_path(self):
+        return data_dir() / "datasets" / f"{self.name}.hdf5"
+
+    @abstractmethod
+    def generate_dataset(self, size: int, seed: int = 0, progress: bool = True) -> Dataset:
+        """Make a D4RL-like dataset of ``size`` units (steps or episodes, as the domain counts)."""
+
+    @abstractmethod
+    def run_episodes(self, policy: Policy, episodes: int, seed: int = 0, num_envs: int = 1,
+                     progress: bool = True) -> np.ndarray:
+        """Raw evaluation score of each episode under the task's protocol."""
+
+    @abstractmethod
+    def compute_reference_scores(self, episodes: int) -> ReferenceScores:
+        """Random-policy and expert raw scores on this task's own protocol."""
+
+    @property
+    def generator_version(self) -> str:
+        return "1"
+
+    def reference_scores(self, episodes: int = 100) -> ReferenceScores:
+        """Computed once per task and generator version, then cached in the data directory."""
+        path = data_dir() / "reference_scores.json"
+        key = f"{self.name}@{self.generator_version}/{episodes}"
+        cache = json.loads(path.read_text()) if path.exists() else {}
+        if key not in cache:
+            ref = self.compute_reference_scores(episodes)
+            cache[key] = {"random": ref.random, "expert": ref.expert, "episodes": ref.episodes}
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".json.partial")
+            tmp.write_text(json.dumps(cache, indent=1, sort_keys=True))
+            tmp.replace(path)
+        return ReferenceScores(**cache[key])

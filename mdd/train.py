@@ -1,0 +1,192 @@
+"""Train planner, critic and inverse dynamics together, with atomic checkpoints and resume.
+
+One iteration samples one batch of window starts and takes one Adam step on each network
+(the planner's denoising loss, the critic's MSE to the normalized value, the inverse
+dynamics' DDPM loss). All randomness after initialization flows from one torch.Generator whose
+state is checkpointed, so a resumed run ends with the same weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch.optim.lr_scheduler import CosineAnnealingLR
+from tqdm.auto import tqdm
+
+from mdd import checkpoint, tracking
+from mdd.agent import Agent, Normalizer
+from mdd.config import Config
+from mdd.data.storage import Dataset
+from mdd.data.windows import WindowDataset
+from mdd.errors import CheckpointError
+from mdd.schedule import Schedule
+from mdd.tasks.base import Task
+
+RUN_FILE = "run.json"
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    step: int
+    losses: dict[str, float]
+    seconds: float
+    mlflow_run_id: str | None
+
+
+def _set_threads(cfg: Config) -> None:
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+
+
+class Trainer:
+    def __init__(self, task: Task, schedule: Schedule, cfg: Config, dataset: Dataset):
+        self.task, self.schedule, self.cfg = task, schedule, cfg
+        _set_threads(cfg)
+        torch.manual_seed(cfg.train.seed)
+        dev = cfg.train.device
+        self.windows = WindowDataset(dataset, schedule, task.value, task.rebase_dims, device=dev)
+        self.agent = Agent(cfg, schedule, dataset.obs_dim, dataset.act_dim, device=dev)
+        steps = cfg.train.steps
+        self.opt_planner = torch.optim.Adam(self.agent.planner.parameters(), lr=cfg.planner.lr)
+        self.opt_critic = torch.optim.Adam(self.agent.critic.parameters(), lr=cfg.critic.lr)
+        self.opt_invdyn = torch.optim.Adam(self.agent.invdyn.parameters(), lr=cfg.invdyn.lr)
+        self.sched_planner = CosineAnnealingLR(self.opt_planner, T_max=steps)
+        self.sched_invdyn = CosineAnnealingLR(self.opt_invdyn, T_max=steps)
+        self.generator = torch.Generator(device=dev).manual_seed(cfg.train.seed)
+        self.step = 0
+
+    @property
+    def normalizer(self) -> Normalizer:
+        return Normalizer.from_state(self.windows.normalizer_state())
+
+    def train_step(self) -> dict[str, float]:
+        a, g = self.agent, self.generator
+        starts = self.windows.sample_starts(self.cfg.train.batch_size, g)
+        plans, values = self.windows.planner_batch(starts)
+        cond, actions = self.windows.inverse_dynamics_batch(starts)
+
+        loss_planner = a.sde.loss(a.planner, plans, g)
+        self.opt_planner.zero_grad(set_to_none=True)
+        loss_planner.backward()
+        self.opt_planner.step()
+        self.sched_planner.step()
+        a.planner_ema.update(a.planner)
+
+        loss_critic = F.mse_loss(a.critic(plans), values)
+        self.opt_critic.zero_grad(set_to_none=True)
+        loss_critic.backward()
+        self.opt_critic.step()
+
+        loss_invdyn = a.ddpm.loss(a.invdyn, actions, cond, g)
+        self.opt_invdyn.zero_grad(set_to_none=True)
+        loss_invdyn.backward()
+        self.opt_invdyn.step()
+        self.sched_invdyn.step()
+        a.invdyn_ema.update(a.invdyn)
+
+        self.step += 1
+        return {"loss/planner": loss_planner.item(), "loss/critic": loss_critic.item(),
+                "loss/invdyn": loss_invdyn.item()}
+
+    def state_dict(self, extra: dict) -> dict:
+        return {
+            "task": self.task.name, "schedule": str(self.schedule), "config": self.cfg.to_json(),
+            "step": self.step, "agent": self.agent.state_dict(), "normalizer": self.normalizer.state_dict(),
+            "optim": {"planner": self.opt_planner.state_dict(), "critic": self.opt_critic.state_dict(),
+                      "invdyn": self.opt_invdyn.state_dict()},
+            "lr_sched": {"planner": self.sched_planner.state_dict(), "invdyn": self.sched_invdyn.state_dict()},
+            "rng": self.generator.get_state(), **extra,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.opt_planner.load_state_dict(state["optim"]["planner"])
+        self.opt_critic.load_state_dict(state["optim"]["critic"])
+        self.opt_invdyn.load_state_dict(state["optim"]["invdyn"])
+        self.sched_planner.load_state_dict(state["lr_sched"]["planner"])
+        self.sched_invdyn.load_state_dict(state["lr_sched"]["invdyn"])
+        self.generator.set_state(state["rng"])
+        self.step = int(state["step"])
+
+
+def check_compatible(state: dict, task: Task, schedule: Schedule, where: str) -> None:
+    if state["task"] != task.name:
+        raise CheckpointError(f"{where} was trained on task {state['task']}, not {task.name}")
+    if state["schedule"] != str(schedule):
+        raise CheckpointError(f"{where} was trained with schedule {state['schedule']}, not {schedule}")
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir: str | os.PathLike,
+          resume: bool = False, profile: str = "custom", dataset_source: str = "", progress: bool = True,
+          track: bool = True, stop_after: int | None = None) -> TrainResult:
+    """Train into ``run_dir``; ``stop_after`` ends early (tests use it to simulate an interruption)."""
+    run_dir = Path(run_dir)
+    ckpt_path = run_dir / checkpoint.NAME
+    state = None
+    if resume:
+        state = checkpoint.load(ckpt_path)
+        check_compatible(state, task, schedule, f"checkpoint {ckpt_path}")
+        cfg = Config.from_dict(json.loads(state["config"]))
+    elif ckpt_path.exists():
+        raise CheckpointError(f"{run_dir} already holds a run: pass --resume to continue it, or another --out")
+
+    trainer = Trainer(task, schedule, cfg, dataset)
+    mlflow_run_id = None
+    if state is not None:
+        trainer.load_state_dict(state)
+        mlflow_run_id = state.get("mlflow_run_id") or None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    info = {"task": task.name, "schedule": str(schedule), "profile": profile, "dataset": dataset_source,
+            "dataset_generator": str(dataset.meta.get("generator", "user")), "config": cfg.to_dict()}
+
+    params = {"task": task.name, "domain": task.domain, "schedule": str(schedule),
+              "jumps": json.dumps(list(schedule.jumps)), "horizon": schedule.horizon, "span": schedule.span,
+              "profile": profile, "dataset": dataset_source, **cfg.flat()}
+    tags = {"mdd.task": task.name, "mdd.domain": task.domain, "mdd.schedule": str(schedule),
+            "mdd.profile": profile, "mdd.dataset_generator": info["dataset_generator"]}
+    total = cfg.train.steps
+    last = min(total, stop_after) if stop_after is not None else total
+    start = time.perf_counter()
+    losses: dict[str, float] = {}
+    with tracking.run(f"mdd/{task.name}", run_name=f"{task.name} {schedule}", run_id=mlflow_run_id,
+                      params=params, tags=tags, enabled=track) as tracker:
+        mlflow_run_id = tracker.run_id
+        info["mlflow_run_id"] = mlflow_run_id
+        _write_json(run_dir / RUN_FILE, info)
+        if state is None:
+            tracker.metrics(trainer.agent.parameter_counts(), step=0)
+        bar = tqdm(total=total, initial=trainer.step, desc=f"train {task.name} {schedule}",
+                   disable=not progress, mininterval=1.0)
+        sums: dict[str, float] = {}
+        count = 0
+        while trainer.step < last:
+            out = trainer.train_step()
+            for k, v in out.items():
+                sums[k] = sums.get(k, 0.0) + v
+            count += 1
+            bar.update(1)
+            if trainer.step % cfg.train.log_every == 0 or trainer.step == last:
+                losses = {k: v / count for k, v in sums.items()}
+                tracker.metrics(losses | {"lr/planner": trainer.sched_planner.get_last_lr()[0]}, step=trainer.step)
+                bar.set_postfix({k.split("/")[1]: f"{v:.3f}" for k, v in losses.items()})
+                sums, count = {}, 0
+            if trainer.step % cfg.train.checkpoint_every == 0 or trainer.step == last:
+                checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "",
+                                                    "dataset": dataset_source}), ckpt_path)
+        bar.close()
+        seconds = time.perf_counter() - start
+        tracker.metrics({"time/train_seconds": seconds}, step=trainer.step)
+    return TrainResult(run_dir, trainer.step, losses, seconds, mlflow_run_id)

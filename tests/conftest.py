@@ -1,0 +1,39 @@
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+warnings.filterwarnings("ignore")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def isolated_dirs(tmp_path_factory):
+    """Keep generated data, cached reference scores and MLflow runs out of the user's home."""
+    root = tmp_path_factory.mktemp("mdd-home")
+    os.environ["MDD_DATA_DIR"] = str(root / "data")
+    os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{root / 'mlflow.db'}"
+    yield root
+
+
+@pytest.fixture(scope="session")
+def umaze_dataset_path(tmp_path_factory):
+    from mdd.data import storage
+    from mdd.tasks import get_task
+
+    path = tmp_path_factory.mktemp("data") / "umaze-3k.hdf5"
+    storage.save(get_task("maze2d-umaze").generate_dataset(3000, seed=1, progress=False), path)
+    return path
+
+
+def make_dataset(n=10, obs_dim=2, act_dim=1, rewards=None, terminals=None, timeouts=None):
+    from mdd.data.storage import Dataset
+
+    obs = np.stack([np.arange(n, dtype=np.float32)] * obs_dim, axis=1) * np.arange(1, obs_dim + 1)
+    return Dataset(
+        observations=obs.astype(np.float32),
+        actions=np.arange(n * act_dim, dtype=np.float32).reshape(n, act_dim) / (n * act_dim),
+        rewards=np.zeros(n, np.float32) if rewards is None else np.asarray(rewards, np.float32),
+        terminals=np.zeros(n, bool) if terminals is None else np.asarray(terminals, bool),
+        timeouts=np.zeros(n, bool) if timeouts is None else np.asarray(timeouts, bool),
+    )

@@ -1,0 +1,84 @@
+import pytest
+import torch
+
+from mdd import checkpoint
+from mdd.config import resolve
+from mdd.data import storage
+from mdd.errors import CheckpointError
+from mdd.schedule import Schedule
+from mdd.tasks import get_task
+from mdd.train import train
+
+
+def test_atomic_save_keeps_the_old_checkpoint_when_a_write_fails(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint.pt"
+    checkpoint.save({"step": 1}, path)
+
+    def broken_save(obj, f):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError):
+        checkpoint.save({"step": 2}, path)
+    monkeypatch.undo()
+    assert checkpoint.load(path)["step"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+
+
+def test_load_rejects_foreign_and_corrupt_files(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        checkpoint.load(tmp_path / "missing.pt")
+    (tmp_path / "corrupt.pt").write_bytes(b"\x00garbage")
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        checkpoint.load(tmp_path / "corrupt.pt")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not an mdd checkpoint"):
+        checkpoint.load(tmp_path / "foreign.pt")
+
+
+def _weights(run_dir):
+    return checkpoint.load(run_dir / checkpoint.NAME)["agent"]
+
+
+def _assert_same(a, b):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            _assert_same(a[k], b[k])
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b)
+    else:
+        assert a == b
+
+
+def test_resumed_run_ends_with_the_same_weights(tmp_path, umaze_dataset_path):
+    task = get_task("maze2d-umaze")
+    ds = storage.load(umaze_dataset_path)
+    schedule = Schedule.parse("2x10,4x21")
+    cfg = lambda: resolve("smoke", overrides={"train.steps": 8, "train.checkpoint_every": 3})
+    straight = train(task, schedule, cfg(), ds, tmp_path / "straight", progress=False, track=False)
+    assert straight.step == 8
+
+    partial = train(task, schedule, cfg(), ds, tmp_path / "resumed", progress=False, track=False, stop_after=5)
+    assert partial.step == 5
+    assert checkpoint.load(tmp_path / "resumed")["step"] == 5
+    resumed = train(task, schedule, cfg(), ds, tmp_path / "resumed", resume=True, progress=False, track=False)
+    assert resumed.step == 8
+    _assert_same(_weights(tmp_path / "straight"), _weights(tmp_path / "resumed"))
+    state = checkpoint.load(tmp_path / "resumed")
+    _assert_same(state["optim"], checkpoint.load(tmp_path / "straight")["optim"])
+
+
+def test_a_run_dir_is_never_silently_overwritten_or_resumed_with_another_schedule(tmp_path, umaze_dataset_path):
+    task = get_task("maze2d-umaze")
+    ds = storage.load(umaze_dataset_path)
+    cfg = resolve("smoke", overrides={"train.steps": 2})
+    train(task, task.dv_schedule, cfg, ds, tmp_path / "run", progress=False, track=False)
+    with pytest.raises(CheckpointError, match="already holds a run"):
+        train(task, task.dv_schedule, cfg, ds, tmp_path / "run", progress=False, track=False)
+    with pytest.raises(CheckpointError, match="schedule 15x31, not 4x31"):
+        train(task, Schedule.parse("4x31"), cfg, ds, tmp_path / "run", resume=True, progress=False, track=False)
+    with pytest.raises(CheckpointError, match="task maze2d-umaze, not maze2d-medium"):
+        train(get_task("maze2d-medium"), task.dv_schedule, cfg, ds, tmp_path / "run", resume=True,
+              progress=False, track=False)

@@ -1,0 +1,114 @@
+import json
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from mdd.cli import data_main, eval_main, train_main
+
+
+def one_line_error(capsys, code, expected_code=2):
+    err = capsys.readouterr().err.strip()
+    assert code == expected_code
+    assert len(err.splitlines()) == 1, err
+    assert "Traceback" not in err
+    return err
+
+
+def test_unknown_task(capsys):
+    err = one_line_error(capsys, train_main(["maze9d-huge", "--profile", "smoke"]))
+    assert "unknown task 'maze9d-huge'" in err and "maze2d-umaze" in err
+    err = one_line_error(capsys, data_main(["generate", "nope"]))
+    assert "unknown task 'nope'" in err
+
+
+@pytest.mark.parametrize("schedule, words", [
+    ("4x0", "repeats a jump 0 times"),
+    ("4x30", "horizon is 32"),
+    ("30x31", "longer than the task's limit"),
+    ("a,b", "not 'K' or 'KxN'"),
+])
+def test_bad_schedule(capsys, tmp_path, schedule, words):
+    code = train_main(["maze2d-umaze", "--schedule", schedule, "--profile", "smoke", "--out", str(tmp_path / "r")])
+    assert words in one_line_error(capsys, code)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--profile", "huge"], "unknown profile 'huge'"),
+    (["--set", "train.stepz=3"], "unknown config key 'train.stepz'"),
+    (["--set", "train.steps=many"], "not a valid int"),
+    (["--set", "planner.d_model=100"], "multiple of 32"),
+    (["--set", "nonsense"], "not of the form"),
+])
+def test_bad_config(capsys, tmp_path, args, words):
+    code = train_main(["maze2d-umaze", "--profile", "smoke", "--out", str(tmp_path / "r"), *args])
+    assert words in one_line_error(capsys, code)
+    assert not (tmp_path / "r").exists()
+
+
+def test_malformed_dataset(capsys, tmp_path):
+    bad = tmp_path / "bad.hdf5"
+    with h5py.File(bad, "w") as f:
+        f["observations"] = np.zeros((10, 4))
+    code = train_main(["maze2d-umaze", "--profile", "smoke", "--dataset", str(bad), "--out", str(tmp_path / "r")])
+    assert "lacks the key(s) actions" in one_line_error(capsys, code)
+    with h5py.File(bad, "w") as f:
+        for k, v in dict(observations=np.zeros((10, 7)), actions=np.zeros((10, 2)), rewards=np.zeros(10),
+                         terminals=np.zeros(10), timeouts=np.zeros(10)).items():
+            f[k] = v
+    code = train_main(["maze2d-umaze", "--profile", "smoke", "--dataset", str(bad), "--out", str(tmp_path / "r")])
+    assert "observations have 7 dims but the task's env has 4" in one_line_error(capsys, code)
+    assert not (tmp_path / "r").exists()
+
+
+def test_argparse_errors_are_one_line_with_exit_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        eval_main(["--episodes", "x"])
+    assert exc.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_eval_of_a_missing_run(capsys, tmp_path):
+    assert "no checkpoint" in one_line_error(capsys, eval_main([str(tmp_path / "nowhere")]))
+
+
+def test_end_to_end_smoke(capsys, tmp_path):
+    """Generate a tiny dataset, train a few steps, evaluate 2 episodes: well under a minute."""
+    start = time.perf_counter()
+    data = tmp_path / "umaze.hdf5"
+    assert data_main(["generate", "maze2d-umaze", "--steps", "2000", "--out", str(data), "--quiet"]) == 0
+    run = tmp_path / "run"
+    assert train_main(["maze2d-umaze", "--schedule", "5x10,20x21", "--profile", "smoke", "--dataset", str(data),
+                       "--out", str(run), "--quiet"]) == 0
+    capsys.readouterr()
+    assert eval_main([str(run), "--episodes", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episodes"] == 2 and result["schedule"] == "5x10,20x21"
+    assert len(result["normalized"]) == 2
+    expected = 100 * (np.mean([result["raw_mean"]]) - result["ref_random"]) / (result["ref_expert"] - result["ref_random"])
+    assert result["normalized_mean"] == pytest.approx(expected)
+    assert (run / "eval.json").exists() and (run / "checkpoint.pt").exists()
+    # The run and its evaluation landed in the MLflow store.
+    import mlflow
+
+    run_id = json.loads((run / "run.json").read_text())["mlflow_run_id"]
+    logged = mlflow.tracking.MlflowClient().get_run(run_id)
+    assert logged.data.params["schedule"] == "5x10,20x21"
+    assert logged.data.metrics["eval/normalized_mean"] == pytest.approx(result["normalized_mean"])
+    assert "loss/planner" in logged.data.metrics
+    # Resume of a finished run is a no-op that keeps the step count.
+    assert train_main(["maze2d-umaze", "--schedule", "5x10,20x21", "--profile", "smoke", "--dataset", str(data),
+                       "--out", str(run), "--resume", "--quiet"]) == 0
+    assert "to step 20" in capsys.readouterr().out
+    assert time.perf_counter() - start < 60
+
+
+def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", "from mdd.cli import train_main; raise SystemExit(train_main())",
+                           "maze2d-umaze", "--schedule", "0x31"], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("mdd-train: error: schedule jump 0 is below 1")

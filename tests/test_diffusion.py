@@ -1,0 +1,96 @@
+import torch
+
+from mdd.diffusion import DDPM, EMA, VPSDE
+
+
+class Spy(torch.nn.Module):
+    """Records what the denoiser is fed and predicts noise that would move token 0."""
+
+    def __init__(self):
+        super().__init__()
+        self.inputs = []
+        self.scale = torch.nn.Parameter(torch.tensor(1.0))
+
+    def forward(self, x, t):
+        self.inputs.append(x.detach().clone())
+        return torch.ones_like(x) * self.scale
+
+
+def test_training_input_clamps_first_state_exactly():
+    spy = Spy()
+    x0 = torch.randn(8, 5, 3)
+    VPSDE().loss(spy, x0, torch.Generator().manual_seed(0))
+    fed = spy.inputs[0]
+    assert torch.equal(fed[:, 0], x0[:, 0])
+    assert not torch.allclose(fed[:, 1:], x0[:, 1:])
+
+
+def test_training_loss_ignores_first_token():
+    class Perfect(torch.nn.Module):
+        def forward(self, x, t):
+            out = self.noise.clone()
+            out[:, 0] = 1e3  # wrong on token 0 only
+            return out
+
+    sde, x0 = VPSDE(), torch.randn(4, 6, 2)
+    g = torch.Generator().manual_seed(1)
+    model = Perfect()
+    # Reproduce the noise the loss will draw: t first, then the noise.
+    g_copy = torch.Generator().manual_seed(1)
+    torch.rand(4, generator=g_copy)
+    model.noise = torch.randn(x0.shape, generator=g_copy)
+    assert sde.loss(model, x0, g).item() == 0.0
+
+
+def test_sampling_keeps_first_state_exactly_at_every_step():
+    spy = Spy()
+    first = torch.randn(6, 3)
+    out = VPSDE().sample(spy, first, horizon=7, steps=5, generator=torch.Generator().manual_seed(0))
+    assert len(spy.inputs) == 5
+    for x in spy.inputs:
+        assert torch.equal(x[:, 0], first)
+    assert torch.equal(out[:, 0], first)
+    assert out.shape == (6, 7, 3)
+
+
+def test_sampling_is_reproducible_with_a_seeded_generator():
+    spy = Spy()
+    first = torch.zeros(2, 2)
+    a = VPSDE().sample(spy, first, 4, 3, generator=torch.Generator().manual_seed(5))
+    b = VPSDE().sample(spy, first, 4, 3, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a, b)
+
+
+def test_vp_marginals_are_variance_preserving():
+    alpha, sigma = VPSDE().alpha_sigma(torch.linspace(0.001, 1, 50))
+    torch.testing.assert_close(alpha**2 + sigma**2, torch.ones(50))
+    assert alpha[-1] < 0.01 and alpha[0] > 0.999
+
+
+def test_ddpm_actions_are_clipped_and_shaped():
+    class Zero(torch.nn.Module):
+        def forward(self, a, k, cond):
+            return torch.zeros_like(a)
+
+    ddpm = DDPM(steps=10)
+    assert ddpm.alpha_bar[-1] < 0.01
+    a = ddpm.sample(Zero(), torch.zeros(16, 4), act_dim=2, temperature=0.5, generator=torch.Generator().manual_seed(0))
+    assert a.shape == (16, 2) and a.abs().max() <= 1.0
+
+
+def test_ema_warms_up_then_tracks():
+    model = torch.nn.Linear(1, 1, bias=False)
+    ema = EMA(model, decay=0.9999)
+    w0 = ema.model.weight.item()
+    with torch.no_grad():
+        model.weight.fill_(1.0)
+    ema.update(model)  # the first update decays by (1 + 1) / (10 + 1), not 0.9999
+    expected = w0 + (1 - 2 / 11) * (1.0 - w0)
+    assert abs(ema.model.weight.item() - expected) < 1e-6
+    for _ in range(200):
+        ema.update(model)
+    assert abs(ema.model.weight.item() - 1.0) < 1e-3
+    state = ema.state_dict()
+    other = EMA(torch.nn.Linear(1, 1, bias=False), decay=0.9999)
+    other.load_state_dict(state)
+    assert other.updates == 201 and torch.equal(other.model.weight, ema.model.weight)

@@ -1,0 +1,98 @@
+import numpy as np
+import pytest
+import torch
+
+from conftest import make_dataset
+from mdd.data.windows import ValueSpec, WindowDataset, monte_carlo_values, path_bounds
+from mdd.schedule import Schedule
+
+GOAL = ValueSpec(mode="goal", discount=1.0, max_path_length=4)
+
+
+def goal_dataset():
+    # A goal is reached at step 3; the rest of the stream is cut into chunks of at most 4 steps.
+    rewards = np.zeros(10)
+    rewards[3] = 1
+    return make_dataset(10, rewards=rewards)
+
+
+def test_goal_segmentation_cuts_at_goal_and_max_path_length():
+    starts, stops = path_bounds(goal_dataset(), GOAL)
+    assert starts.tolist() == [0, 4, 8]
+    assert stops.tolist() == [4, 8, 10]
+
+
+def test_goal_values_hand_computed_and_normalized():
+    ds = goal_dataset()
+    starts, stops = path_bounds(ds, GOAL)
+    values = monte_carlo_values(ds, GOAL, starts, stops)
+    assert values.tolist() == [-3, -2, -1, 0, -4, -3, -2, -1, -2, -1]
+    w = WindowDataset(ds, Schedule.parse("2x2"), GOAL)
+    expected = [-0.5, 0, 0.5, 1, -1, -0.5, 0, 0.5, 0, 0.5]  # min-max to [-1, 1] over (-4, 0)
+    np.testing.assert_allclose(w.values.numpy(), expected, atol=1e-6)
+    assert (w.value_min, w.value_max) == (-4.0, 0.0)
+
+
+def dv_stride_window(obs, start, stop, t, stride, horizon):
+    """DV's construction: the path padded with its last state, read every `stride` steps."""
+    path = list(obs[start:stop])
+    padded = path + [path[-1]] * (stride * horizon)
+    i = t - start
+    return np.stack([padded[i + k * stride] for k in range(horizon)])
+
+
+@pytest.mark.parametrize("stride, horizon", [(2, 3), (1, 4), (3, 5)])
+def test_uniform_schedule_equals_dv_stride_windows(stride, horizon):
+    ds = goal_dataset()
+    w = WindowDataset(ds, Schedule.uniform(stride, horizon), GOAL)
+    starts, stops = path_bounds(ds, GOAL)
+    path_of = np.repeat(np.arange(len(starts)), stops - starts)
+    got = w.windows(torch.arange(len(ds))).numpy()
+    for t in range(len(ds)):
+        p = path_of[t]
+        np.testing.assert_array_equal(got[t], dv_stride_window(ds.observations, starts[p], stops[p], t, stride, horizon))
+
+
+def test_hand_computed_windows():
+    ds = goal_dataset()
+    uniform = WindowDataset(ds, Schedule.parse("2x2"), GOAL)
+    first_dim = lambda w, t: w.windows(torch.tensor([t]))[0, :, 0].tolist()
+    assert first_dim(uniform, 1) == [1, 3, 3]  # padded with the path's last state (3)
+    assert first_dim(uniform, 4) == [4, 6, 7]
+    assert first_dim(uniform, 9) == [9, 9, 9]
+    mixed = WindowDataset(ds, Schedule.parse("1,3"), GOAL)
+    assert first_dim(mixed, 4) == [4, 5, 7]
+    assert first_dim(mixed, 0) == [0, 1, 3]
+
+
+def test_episode_values_discounted_with_last_reward_padding():
+    spec = ValueSpec(mode="episode", discount=0.5, max_path_length=4)
+    timeouts = np.zeros(6, bool)
+    timeouts[2] = True
+    ds = make_dataset(6, rewards=[0, 1, 1, 0, 0, 2], timeouts=timeouts)
+    starts, stops = path_bounds(ds, spec)
+    assert starts.tolist() == [0, 3] and stops.tolist() == [3, 6]
+    values = monte_carlo_values(ds, spec, starts, stops)
+    np.testing.assert_allclose(values, [0.875, 1.75, 1.5, 0.75, 1.5, 3.0])
+
+
+def test_inverse_dynamics_pairs_rebase_xy_on_current_state():
+    ds = goal_dataset()  # observations[i] = (i, 2i)
+    w = WindowDataset(ds, Schedule.parse("2x2"), GOAL, rebase_dims=(0,))
+    cond, actions = w.inverse_dynamics_batch(torch.tensor([2, 4]))
+    mean, std = ds.observations.mean(0), ds.observations.std(0) + 1e-6
+    # start 2: next = min(2 + K_1, last of its path = 3) = 3; start 4: next = 6.
+    for row, (t, nxt) in enumerate([(2, 3), (4, 6)]):
+        expected = [0.0, (2 * t - mean[1]) / std[1], (nxt - t) / std[0], (2 * nxt - mean[1]) / std[1]]
+        np.testing.assert_allclose(cond[row].numpy(), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(actions.numpy(), ds.actions[[2, 4]])
+
+
+def test_sampling_is_vectorized_and_seeded():
+    w = WindowDataset(goal_dataset(), Schedule.parse("2x2"), GOAL)
+    a = w.sample_starts(64, torch.Generator().manual_seed(3))
+    b = w.sample_starts(64, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b) and a.shape == (64,)
+    plans, values = w.planner_batch(a)
+    assert plans.shape == (64, 3, 2) and values.shape == (64,)
+    np.testing.assert_allclose(w.denormalize(plans).numpy(), w.windows(a).numpy(), rtol=1e-5, atol=1e-5)
