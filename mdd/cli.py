@@ -117,7 +117,8 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                         help="override any config value, e.g. --set train.steps=2000 (repeatable)")
     parser.add_argument("--dataset", default=None, help="HDF5 file or minari:<id> (default: generated)")
-    parser.add_argument("--dataset-size", type=int, default=None, help="size of a generated default dataset")
+    parser.add_argument("--dataset-size", type=int, default=None,
+                        help="size of a generated default dataset (default: the profile's data.size, else the task's)")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default: runs/<task>/<schedule>)")
     parser.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
     parser.add_argument("--no-mlflow", action="store_true", help="do not track the run in MLflow")
@@ -130,9 +131,12 @@ def train_main(argv: list[str] | None = None) -> int:
 
         task = get_task(args.task)
         schedule = task.validate_schedule(args.schedule or task.dv_schedule)
+        if args.resume and args.set:
+            raise MddError("--set cannot change a resumed run: it continues with its checkpoint's config")
         cfg = resolve(args.profile, task.overrides_for(args.profile), parse_set_args(args.set))
         run_dir = args.out or Path("runs") / task.name / str(schedule).replace(",", "_")
-        ds, source = resolve_dataset(task, args.dataset, args.dataset_size, progress=not args.quiet)
+        size = args.dataset_size or cfg.data.size or None
+        ds, source = resolve_dataset(task, args.dataset, size, progress=not args.quiet)
         result = train(task, schedule, cfg, ds, run_dir, resume=args.resume, profile=args.profile,
                        dataset_source=source, progress=not args.quiet, track=not args.no_mlflow)
         print(f"trained {task.name} {schedule} to step {result.step} in {result.seconds:.0f} s -> {result.run_dir}")
@@ -145,7 +149,7 @@ def train_main(argv: list[str] | None = None) -> int:
 def eval_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-eval", description="Evaluate a trained run under its task's protocol.")
     parser.add_argument("run_dir", type=Path)
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--episodes", type=int, default=None, help="default: the run's eval.episodes (20 on cpu/paper)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--num-envs", type=int, default=None, help="environments stepped in parallel")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
@@ -160,7 +164,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         from mdd.config import parse_set_args
         from mdd.evaluate import evaluate
 
-        if args.episodes < 1:
+        if args.episodes is not None and args.episodes < 1:
             raise MddError(f"--episodes {args.episodes} must be >= 1")
         if args.num_envs is not None and args.num_envs < 1:
             raise MddError(f"--num-envs {args.num_envs} must be >= 1")
@@ -170,3 +174,58 @@ def eval_main(argv: list[str] | None = None) -> int:
         return 0
 
     return _run("mdd-eval", body, parser, argv)
+
+
+# -- mdd-sweep ----------------------------------------------------------------------------------
+def sweep_main(argv: list[str] | None = None) -> int:
+    parser = _Parser(prog="mdd-sweep", description="Search piecewise jump schedules for a domain with Optuna on Ray.")
+    parser.add_argument("domain")
+    parser.add_argument("--trials", type=int, default=20, help="trials in the study, references included")
+    parser.add_argument("--workers", type=int, default=1, help="trials run concurrently")
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds per trial")
+    parser.add_argument("--profile", default=None, help="training profile (default: the search space's)")
+    parser.add_argument("--space", type=Path, default=None, help="search-space YAML (default: sweeps/<domain>.yaml)")
+    parser.add_argument("--out", type=Path, default=None, help="sweep directory (default: runs/sweeps/<domain>)")
+    parser.add_argument("--resume", action="store_true", help="continue the sweep in --out")
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else local Ray)")
+    parser.add_argument("--storage", default=None, help="Optuna storage URL (default: SQLite in the sweep directory)")
+    parser.add_argument("--seed", type=int, default=0, help="sampler seed")
+    parser.add_argument("--episodes", type=int, default=None, help="final evaluation episodes per task")
+    for flag, help_ in (("--jump-low", "smallest K"), ("--jump-high", "largest K"),
+                        ("--segments-min", "fewest segments"), ("--segments-max", "most segments"),
+                        ("--span-min", "shortest span"), ("--span-max", "longest span")):
+        parser.add_argument(flag, type=int, default=None, help=f"override the space's {help_}")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override for every trial")
+    parser.add_argument("--tasks", default=None, help="comma-separated subset of the domain's tasks (default: all)")
+    parser.add_argument("--no-ray", action="store_true", help="run trials one by one in this process")
+    parser.add_argument("--no-mlflow", action="store_true")
+
+    def body(args: argparse.Namespace) -> int:
+        from mdd.config import parse_set_args, resolve
+        from mdd.sweep.runner import SweepOptions, format_table, ranked, run_sweep
+        from mdd.sweep.space import space_for
+        from mdd.tasks import domain_tasks
+
+        tasks = domain_tasks(args.domain)
+        space = space_for(args.domain, args.space).with_overrides(
+            profile=args.profile, episodes=args.episodes, jump_low=args.jump_low, jump_high=args.jump_high,
+            min_segments=args.segments_min, max_segments=args.segments_max, span_min=args.span_min,
+            span_max=args.span_max)
+        overrides = parse_set_args(args.set)
+        cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **overrides})
+        out = args.out or Path("runs") / "sweeps" / args.domain
+        opts = SweepOptions(domain=args.domain, trials=args.trials, space=space, out=out, workers=args.workers,
+                            seeds=args.seeds, resume=args.resume, address=args.address, storage=args.storage,
+                            use_ray=not args.no_ray, seed=args.seed, track=not args.no_mlflow, overrides=overrides,
+                            tasks=args.tasks.split(",") if args.tasks else None)
+
+        def ensure_dataset(task) -> str:
+            return resolve_dataset(task, None, cfg.data.size or None)[1]
+
+        start = time.perf_counter()
+        study = run_sweep(opts, ensure_dataset, echo=lambda line: print(line, flush=True))
+        print(f"\n{args.domain} sweep ({len(study.trials)} trials in the study, {time.perf_counter() - start:.0f} s) -> {out}")
+        print(format_table(ranked(study)))
+        return 0
+
+    return _run("mdd-sweep", body, parser, argv)

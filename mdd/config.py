@@ -50,6 +50,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 0  # torch intra-op threads; 0 leaves torch's default
     device: str = "cpu"
+    gpus: float = 0.0  # GPU share a sweep worker reserves for one trial (Ray resources)
     log_every: int = 1000
     checkpoint_every: int = 50_000
 
@@ -63,12 +64,25 @@ class PlanConfig:
 
 
 @dataclass
+class DataConfig:
+    size: int = 0  # size of a generated default dataset; 0 = the task's default (D4RL-like)
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 20  # final evaluation episodes per task (mdd-eval's default, a sweep's final rung)
+    rung_episodes: int = 5  # episodes at a sweep's intermediate (pruning) evaluations
+
+
+@dataclass
 class Config:
+    data: DataConfig = field(default_factory=DataConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
     invdyn: InvDynConfig = field(default_factory=InvDynConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return dataclasses.asdict(self)
@@ -95,7 +109,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "planner.ema": 0.999,
         "critic.d_model": 128,
         "invdyn.hidden": 256,
-        "train.steps": 6000,
+        "train.steps": 10000,
         "train.batch_size": 64,
         "train.threads": 2,
         "train.log_every": 200,
@@ -105,6 +119,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "plan.num_envs": 20,
     },
     "smoke": {
+        "data.size": 20_000,
         "planner.d_model": 32,
         "planner.depth": 1,
         "planner.cond_dim": 16,
@@ -121,7 +136,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "train.checkpoint_every": 10,
         "plan.candidates": 4,
         "plan.sampling_steps": 3,
-        "plan.num_envs": 2,
+        "plan.num_envs": 4,
+        "eval.episodes": 2,
+        "eval.rung_episodes": 1,
     },
 }
 
@@ -182,8 +199,11 @@ def _check(cfg: Config) -> None:
         "train.steps": cfg.train.steps, "train.batch_size": cfg.train.batch_size,
         "plan.candidates": cfg.plan.candidates, "plan.sampling_steps": cfg.plan.sampling_steps,
         "plan.num_envs": cfg.plan.num_envs,
+        "eval.episodes": cfg.eval.episodes, "eval.rung_episodes": cfg.eval.rung_episodes,
         "train.log_every": cfg.train.log_every, "train.checkpoint_every": cfg.train.checkpoint_every,
     }
+    if cfg.data.size < 0:
+        raise ConfigError(f"config value data.size={cfg.data.size} must be >= 0")
     for key, value in positive.items():
         if value < 1:
             raise ConfigError(f"config value {key}={value} must be >= 1")

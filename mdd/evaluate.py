@@ -66,10 +66,11 @@ def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | No
     return planner, state
 
 
-def evaluate(run_dir: str | os.PathLike, episodes: int = 20, seed: int = 0, num_envs: int | None = None,
+def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int = 0, num_envs: int | None = None,
              overrides: dict | None = None, progress: bool = True, track: bool = True) -> EvalResult:
     planner, state = load_planner(run_dir, seed, overrides)
     task = get_task(state["task"])
+    episodes = episodes or planner.agent.cfg.eval.episodes
     ref = task.reference_scores()
     start = time.perf_counter()
     raw = task.run_episodes(planner, episodes, seed=seed, num_envs=num_envs or planner.agent.cfg.plan.num_envs,
@@ -91,5 +92,5 @@ def evaluate(run_dir: str | os.PathLike, episodes: int = 20, seed: int = 0, num_
         tracking.log_to_run(run_id, {"eval/normalized_mean": result.normalized_mean,
                                      "eval/normalized_se": result.normalized_se,
                                      "eval/raw_mean": result.raw_mean, "eval/episodes": episodes,
-                                     "eval/seconds": result.seconds})
+                                     "eval/seconds": result.seconds}, step=result.step)
     return result

@@ -1,62 +1,114 @@
-"""MLflow tracking: a local SQLite store by default, ``MLFLOW_TRACKING_URI`` respected."""
+"""MLflow tracking: a local SQLite store by default, ``MLFLOW_TRACKING_URI`` respected.
+
+Runs are driven through ``MlflowClient`` with explicit run ids rather than MLflow's global
+"active run", so a sweep can nest trial and task runs across processes and Ray workers
+(nesting is the ``mlflow.parentRunId`` tag the UI reads).
+"""
 
 from __future__ import annotations
 
 import contextlib
 import logging
 import os
+import time
 from typing import Any, Iterator
 
 from mdd.paths import default_tracking_uri
 
+PARENT_TAG = "mlflow.parentRunId"
 
-def _mlflow():
+
+def client():
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     import mlflow
+    from mlflow.tracking import MlflowClient
 
     for name in ("mlflow", "alembic"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    mlflow.set_tracking_uri(default_tracking_uri())
-    return mlflow
+    uri = default_tracking_uri()
+    mlflow.set_tracking_uri(uri)
+    return MlflowClient(tracking_uri=uri)
+
+
+def experiment_id(name: str) -> str:
+    c = client()
+    exp = c.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    try:
+        return c.create_experiment(name)
+    except Exception:  # another worker created it first
+        return c.get_experiment_by_name(name).experiment_id
+
+
+class Tracker:
+    """Logs to one MLflow run; a no-op when tracking is off (run_id None)."""
+
+    def __init__(self, run_id: str | None):
+        self.run_id = run_id
+
+    def params(self, values: dict[str, Any]) -> None:
+        if self.run_id:
+            from mlflow.entities import Param
+
+            client().log_batch(self.run_id, params=[Param(k, str(v)[:6000]) for k, v in values.items()])
+
+    def metrics(self, values: dict[str, float], step: int | None = None) -> None:
+        if self.run_id:
+            from mlflow.entities import Metric
+
+            now = int(time.time() * 1000)
+            client().log_batch(self.run_id, metrics=[Metric(k, float(v), now, step or 0) for k, v in values.items()])
+
+    def tags(self, values: dict[str, str]) -> None:
+        if self.run_id:
+            from mlflow.entities import RunTag
+
+            client().log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in values.items()])
+
+    def artifact(self, path: str, artifact_path: str | None = None) -> None:
+        if self.run_id:
+            client().log_artifact(self.run_id, path, artifact_path)
 
 
 @contextlib.contextmanager
 def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         params: dict[str, Any] | None = None, tags: dict[str, str] | None = None,
-        enabled: bool = True) -> Iterator["Tracker"]:
+        parent_run_id: str | None = None, enabled: bool = True) -> Iterator[Tracker]:
+    """Open (or reopen, given ``run_id``) a run; it ends FINISHED, or FAILED on an exception."""
     if not enabled:
         yield Tracker(None)
         return
-    mlflow = _mlflow()
-    mlflow.set_experiment(experiment)
-    with mlflow.start_run(run_id=run_id, run_name=run_name) as active:
-        if params and run_id is None:
-            mlflow.log_params({k: str(v)[:500] for k, v in params.items()})
-        if tags:
-            mlflow.set_tags(tags)
-        yield Tracker(active.info.run_id)
+    c = client()
+    all_tags = dict(tags or {})
+    if parent_run_id:
+        all_tags[PARENT_TAG] = parent_run_id
+    if run_id is None:
+        created = c.create_run(experiment_id(experiment), run_name=run_name, tags=all_tags)
+        run_id = created.info.run_id
+        tracker = Tracker(run_id)
+        if params:
+            tracker.params(params)
+    else:
+        c.update_run(run_id, status="RUNNING")
+        tracker = Tracker(run_id)
+        if all_tags:
+            tracker.tags(all_tags)
+    status = "FAILED"
+    try:
+        yield tracker
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        c.set_terminated(run_id, status=status)
 
 
-class Tracker:
-    """Logs to the active MLflow run; a no-op when tracking is off."""
-
-    def __init__(self, run_id: str | None):
-        self.run_id = run_id
-
-    def metrics(self, values: dict[str, float], step: int | None = None) -> None:
-        if self.run_id:
-            _mlflow().log_metrics({k: float(v) for k, v in values.items()}, step=step)
-
-    def artifact(self, path: str) -> None:
-        if self.run_id:
-            _mlflow().log_artifact(path)
-
-
-def log_to_run(run_id: str, values: dict[str, float], tags: dict[str, str] | None = None) -> None:
-    """Add metrics to a finished run (evaluation after training)."""
-    mlflow = _mlflow()
-    client = mlflow.tracking.MlflowClient()
-    for key, value in values.items():
-        client.log_metric(run_id, key, float(value))
-    for key, value in (tags or {}).items():
-        client.set_tag(run_id, key, value)
+def log_to_run(run_id: str, values: dict[str, float], tags: dict[str, str] | None = None,
+               step: int | None = None) -> None:
+    """Add metrics (and tags) to an existing run, e.g. an evaluation after training."""
+    tracker = Tracker(run_id)
+    tracker.metrics(values, step=step)
+    if tags:
+        tracker.tags(tags)

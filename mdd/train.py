@@ -131,8 +131,14 @@ def _write_json(path: Path, data: dict) -> None:
 
 def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir: str | os.PathLike,
           resume: bool = False, profile: str = "custom", dataset_source: str = "", progress: bool = True,
-          track: bool = True, stop_after: int | None = None) -> TrainResult:
-    """Train into ``run_dir``; ``stop_after`` ends early (tests use it to simulate an interruption)."""
+          track: bool = True, stop_after: int | None = None, experiment: str | None = None,
+          parent_run_id: str | None = None, extra_tags: dict[str, str] | None = None) -> TrainResult:
+    """Train into ``run_dir``.
+
+    ``stop_after`` ends at that step with a checkpoint (a sweep's rungs, or a test's
+    interruption); a later call with ``resume=True`` continues. ``experiment``,
+    ``parent_run_id`` and ``extra_tags`` place the MLflow run (a sweep nests it under a trial).
+    """
     run_dir = Path(run_dir)
     ckpt_path = run_dir / checkpoint.NAME
     state = None
@@ -156,13 +162,14 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
               "jumps": json.dumps(list(schedule.jumps)), "horizon": schedule.horizon, "span": schedule.span,
               "profile": profile, "dataset": dataset_source, **cfg.flat()}
     tags = {"mdd.task": task.name, "mdd.domain": task.domain, "mdd.schedule": str(schedule),
-            "mdd.profile": profile, "mdd.dataset_generator": info["dataset_generator"]}
+            "mdd.profile": profile, "mdd.dataset_generator": info["dataset_generator"], **(extra_tags or {})}
     total = cfg.train.steps
     last = min(total, stop_after) if stop_after is not None else total
     start = time.perf_counter()
     losses: dict[str, float] = {}
-    with tracking.run(f"mdd/{task.name}", run_name=f"{task.name} {schedule}", run_id=mlflow_run_id,
-                      params=params, tags=tags, enabled=track) as tracker:
+    with tracking.run(experiment or f"mdd/{task.name}", run_name=f"{task.name} {schedule}",
+                      run_id=mlflow_run_id, params=params, tags=tags, parent_run_id=parent_run_id,
+                      enabled=track) as tracker:
         mlflow_run_id = tracker.run_id
         info["mlflow_run_id"] = mlflow_run_id
         _write_json(run_dir / RUN_FILE, info)

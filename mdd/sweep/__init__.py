@@ -1,0 +1,1 @@
+"""Schedule search: Optuna search spaces, trials on Ray workers, MLflow tracking."""

@@ -1,0 +1,410 @@
+"""The sweep driver: Optuna asks for schedules, Ray workers train and evaluate them.
+
+Study state lives in Optuna storage in the sweep directory (SQLite by default, any Optuna
+storage URL accepted), so ``--resume`` continues a killed sweep: finished trials are kept,
+trials that were running when the driver died are marked failed ("interrupted") and their
+schedules re-enqueued to continue from their checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import optuna
+
+from mdd import tracking
+from mdd.errors import ConfigError, MddError
+from mdd.paths import data_dir, default_tracking_uri
+from mdd.schedule import Schedule
+from mdd.sweep.space import ConstraintViolation, SearchSpace
+from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
+from mdd.tasks import domain_tasks
+
+SWEEP_FILE = "sweep.json"
+MAX_RESAMPLES = 200  # consecutive constraint violations before the space is declared impossible
+
+
+@dataclass
+class SweepOptions:
+    domain: str
+    trials: int
+    space: SearchSpace
+    out: Path
+    workers: int = 1
+    seeds: int = 1
+    resume: bool = False
+    address: str | None = None
+    storage: str | None = None
+    use_ray: bool = True
+    seed: int = 0
+    track: bool = True
+    overrides: dict[str, Any] = field(default_factory=dict)
+    tasks: list[str] | None = None  # a subset of the domain's tasks (default: all of them)
+
+    def domain_tasks(self):
+        tasks = domain_tasks(self.domain)
+        if not self.tasks:
+            return tasks
+        unknown = sorted(set(self.tasks) - {t.name for t in tasks})
+        if unknown:
+            raise MddError(f"task {unknown[0]!r} is not a {self.domain} task: choose from {', '.join(t.name for t in tasks)}")
+        return [t for t in tasks if t.name in self.tasks]
+
+
+def _sampler(space: SearchSpace, seed: int) -> optuna.samplers.BaseSampler:
+    if space.sampler == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=5)
+
+
+def _pruner(space: SearchSpace) -> optuna.pruners.BasePruner:
+    if space.pruner == "none" or space.rungs < 2:
+        return optuna.pruners.NopPruner()
+    if space.pruner == "hyperband":
+        return optuna.pruners.HyperbandPruner(min_resource=1, max_resource=space.rungs - 1)
+    return optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=0)
+
+
+def references(space: SearchSpace, tasks) -> dict[str, Schedule]:
+    """DV's uniform stride and, where the paper gives one, its MDD schedule."""
+    refs = {"DV": tasks[0].dv_schedule}
+    if tasks[0].paper_schedule:
+        refs["MDD (paper)"] = Schedule.parse(tasks[0].paper_schedule)
+    return refs
+
+
+class LocalReporter:
+    def __init__(self, study: optuna.Study):
+        self.study = study
+        self.trials: dict[int, optuna.trial.Trial] = {}
+
+    def report(self, number: int, value: float, step: int) -> bool:
+        trial = self.trials[number]
+        trial.report(value, step)
+        return trial.should_prune()
+
+
+class Executor:
+    """Runs trial specs; ``poll`` returns finished (number, result-or-exception) pairs."""
+
+    def submit(self, spec: TrialSpec) -> None: ...
+
+    def poll(self) -> list[tuple[int, TrialResult | BaseException]]: ...
+
+    def shutdown(self) -> None: ...
+
+
+class InProcessExecutor(Executor):
+    """Sequential, in the driver's process: for debugging and tests (``--no-ray``)."""
+
+    def __init__(self, reporter: LocalReporter):
+        self.reporter, self.pending = reporter, []
+
+    def submit(self, spec: TrialSpec) -> None:
+        self.pending.append(spec)
+
+    def poll(self):
+        if not self.pending:
+            return []
+        spec = self.pending.pop(0)
+        try:
+            return [(spec.number, run_trial(spec, self.reporter))]
+        except Exception as exc:  # a failing trial is recorded; the sweep goes on
+            return [(spec.number, exc)]
+
+    def shutdown(self) -> None:
+        pass
+
+
+class RayExecutor(Executor):
+    def __init__(self, opts: SweepOptions, storage_url: str, study_name: str, cpus: int, gpus: float):
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        self.ray = ray
+        address = opts.address or os.environ.get("RAY_ADDRESS")
+        env = {"MDD_DATA_DIR": str(data_dir()), "MLFLOW_TRACKING_URI": default_tracking_uri(),
+               "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": str(cpus)}
+        kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env}, "include_dashboard": False,
+                                  "log_to_driver": False, "configure_logging": False}
+        if address:
+            kwargs["address"] = address
+        else:
+            kwargs["num_cpus"] = max(opts.workers * cpus, os.cpu_count() or 1)
+        self.started_here = not ray.is_initialized()
+        ray.init(**kwargs)
+        node = ray.get_runtime_context().get_node_id()
+        # The reporter talks to the study's storage, which lives beside the driver.
+        self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
+            scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name)
+        self.remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=2)(_remote_trial)
+        self.refs: dict[Any, int] = {}
+
+    def submit(self, spec: TrialSpec) -> None:
+        self.refs[self.remote.remote(spec, self.reporter)] = spec.number
+
+    def poll(self):
+        if not self.refs:
+            return []
+        done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=5.0)
+        out = []
+        for ref in done:
+            number = self.refs.pop(ref)
+            try:
+                out.append((number, self.ray.get(ref)))
+            except Exception as exc:
+                out.append((number, getattr(exc, "cause", None) or exc))
+        return out
+
+    def shutdown(self) -> None:
+        if self.started_here:
+            self.ray.shutdown()
+
+
+class _StorageReporter:
+    """Ray actor: reports intermediate values to the study and answers should_prune."""
+
+    def __init__(self, storage_url: str, study_name: str):
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        self.study = optuna.load_study(study_name=study_name, storage=storage_url)
+        self.ids: dict[int, int] = {}
+
+    def set_trial_id(self, number: int, trial_id: int) -> None:
+        self.ids[number] = trial_id
+
+    def report(self, number: int, value: float, step: int) -> bool:
+        if number not in self.ids:
+            self.ids[number] = next(t._trial_id for t in self.study.get_trials(deepcopy=False) if t.number == number)
+        trial = optuna.trial.Trial(self.study, self.ids[number])
+        trial.report(value, step)
+        return trial.should_prune()
+
+
+class _ActorReporter:
+    def __init__(self, handle):
+        self.handle = handle
+
+    def report(self, number: int, value: float, step: int) -> bool:
+        import ray
+
+        return ray.get(self.handle.report.remote(number, value, step))
+
+
+def _remote_trial(spec: TrialSpec, reporter_handle) -> TrialResult:
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    return run_trial(spec, _ActorReporter(reporter_handle))
+
+
+# -- the driver ------------------------------------------------------------------------------
+def _finished(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    """Trials that count towards --trials: complete, pruned by the pruner, or failed on their own."""
+    out = []
+    for t in study.get_trials(deepcopy=False):
+        if t.state == optuna.trial.TrialState.COMPLETE:
+            out.append(t)
+        elif t.state == optuna.trial.TrialState.PRUNED and "constraint" not in t.user_attrs:
+            out.append(t)
+        elif t.state == optuna.trial.TrialState.FAIL and "interrupted" not in t.user_attrs:
+            out.append(t)
+    return out
+
+
+def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
+    out = opts.out
+    meta_path = out / SWEEP_FILE
+    if opts.resume:
+        if not meta_path.exists():
+            raise MddError(f"nothing to resume: {out} holds no sweep (no {SWEEP_FILE})")
+        meta = json.loads(meta_path.read_text())
+        if meta["domain"] != opts.domain:
+            raise MddError(f"{out} holds a {meta['domain']} sweep, not {opts.domain}")
+        return meta, meta["storage"]
+    if meta_path.exists():
+        raise MddError(f"{out} already holds a sweep: pass --resume to continue it, or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    storage = opts.storage or f"sqlite:///{(out / 'study.db').resolve()}"
+    meta = {"domain": opts.domain, "study_name": f"mdd-{opts.domain}", "storage": storage,
+            "space": opts.space.source, "profile": opts.space.profile, "seeds": opts.seeds,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "mlflow_run_id": None}
+    return meta, storage
+
+
+def _write_meta(out: Path, meta: dict) -> None:
+    tmp = out / (SWEEP_FILE + ".partial")
+    tmp.write_text(json.dumps(meta, indent=2))
+    os.replace(tmp, out / SWEEP_FILE)
+
+
+def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str], None] = print) -> optuna.Study:
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    space, tasks = opts.space, opts.domain_tasks()
+    if space.domain != opts.domain:
+        raise ConfigError(f"{space.source}: domain {space.domain!r} does not match the sweep's {opts.domain!r}")
+    if space.horizon != tasks[0].horizon:
+        raise ConfigError(f"{space.source}: horizon {space.horizon} is not the {opts.domain} horizon {tasks[0].horizon}")
+    if opts.trials < 1 or opts.workers < 1 or opts.seeds < 1:
+        raise ConfigError("--trials, --workers and --seeds must be >= 1")
+    from mdd.config import resolve
+
+    profile_cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **opts.overrides})
+    meta, storage = _prepare_dir(opts)
+    try:
+        study = optuna.create_study(study_name=meta["study_name"], storage=storage, direction="maximize",
+                                    sampler=_sampler(space, opts.seed), pruner=_pruner(space),
+                                    load_if_exists=opts.resume)
+    except optuna.exceptions.DuplicatedStudyError:
+        raise MddError(f"storage {storage} already has a study {meta['study_name']}: pass --resume") from None
+    except Exception as exc:
+        raise MddError(f"cannot open Optuna storage {storage} ({exc.__class__.__name__})") from None
+
+    refs = references(space, tasks)
+    if not opts.resume:
+        for label, sched in refs.items():
+            study.enqueue_trial(space.params_for(sched), user_attrs={"reference": label, "schedule": str(sched)},
+                                skip_if_exists=True)
+    else:
+        for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+            study._storage.set_trial_user_attr(t._trial_id, "interrupted", True)
+            study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
+            attrs = {k: v for k, v in t.user_attrs.items() if k in ("reference", "schedule")}
+            attrs["resume_dir"] = t.user_attrs.get("work_dir", "")
+            study.enqueue_trial(t.params, user_attrs=attrs)
+            echo(f"trial {t.number} ({t.user_attrs.get('schedule', '?')}) was interrupted: re-enqueued")
+
+    datasets = {t.name: ensure_dataset(t) for t in tasks}
+    meta.update({"trials": opts.trials, "workers": opts.workers})
+    overrides = {**space.overrides, **opts.overrides}
+    with tracking.run("mdd-sweep", run_name=f"sweep {opts.domain}", run_id=meta.get("mlflow_run_id"),
+                      params={"domain": opts.domain, "trials": opts.trials, "profile": space.profile,
+                              "seeds": opts.seeds, "space": space.source, "workers": opts.workers},
+                      tags={"mdd.kind": "sweep", "mdd.domain": opts.domain}, enabled=opts.track) as parent:
+        meta["mlflow_run_id"] = parent.run_id
+        _write_meta(opts.out, meta)
+        reporter = LocalReporter(study)
+        cpus, gpus = max(1, profile_cfg.train.threads), profile_cfg.train.gpus
+        executor: Executor = (RayExecutor(opts, storage, meta["study_name"], cpus, gpus) if opts.use_ray
+                              else InProcessExecutor(reporter))
+        running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
+        try:
+            _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, refs, echo,
+                   profile_cfg)
+        finally:
+            executor.shutdown()
+        _summary_metrics(study, parent, refs)
+    return study
+
+
+def _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, refs, echo,
+           profile_cfg) -> None:
+    tasks = [t.name for t in opts.domain_tasks()]
+    resamples = 0
+    while True:
+        finished = len(_finished(study))
+        while finished + len(running) < opts.trials and len(running) < opts.workers:
+            trial = study.ask()
+            try:
+                # References (DV, the paper's MDD) are trained whatever the space's constraints say.
+                schedule = space.sample(trial, enforce="reference" not in trial.user_attrs)
+                for t in opts.domain_tasks():
+                    t.validate_schedule(schedule)
+            except (ConstraintViolation, MddError) as exc:
+                trial.set_user_attr("constraint", str(exc))
+                study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+                resamples += 1
+                if resamples >= MAX_RESAMPLES:
+                    raise MddError(f"{MAX_RESAMPLES} schedules in a row broke the space's constraints "
+                                   f"(last: {exc}): widen the space") from None
+                continue
+            resamples = 0
+            trial.set_user_attr("schedule", str(schedule))
+            work_dir = trial.user_attrs.get("resume_dir") or str((opts.out / "trials" / f"{trial.number:04d}").resolve())
+            trial.set_user_attr("work_dir", work_dir)
+            spec = TrialSpec(number=trial.number, schedule=str(schedule), tasks=tasks, datasets=datasets,
+                             profile=space.profile, overrides=overrides, seeds=list(range(opts.seeds)),
+                             rungs=space.rungs, rung_episodes=space.rung_episodes or profile_cfg.eval.rung_episodes,
+                             episodes=space.episodes or profile_cfg.eval.episodes,
+                             work_dir=work_dir, experiment="mdd-sweep", parent_run_id=parent.run_id,
+                             track=opts.track)
+            reporter.trials[trial.number] = trial
+            running[trial.number] = (trial, str(schedule), time.perf_counter())
+            executor.submit(spec)
+        if not running:
+            return
+        for number, outcome in executor.poll():
+            trial, schedule, _ = running.pop(number)
+            _record(study, trial, schedule, outcome, echo)
+            _echo_best(study, refs, echo)
+
+
+def _record(study, trial, schedule: str, outcome, echo) -> None:
+    if isinstance(outcome, BaseException):
+        trial.set_user_attr("error", f"{outcome.__class__.__name__}: {outcome}"[:2000])
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        echo(f"trial {trial.number:>3} {schedule:<24} FAILED: {outcome.__class__.__name__}: {str(outcome)[:200]}")
+        return
+    trial.set_user_attr("scores", outcome.scores)
+    trial.set_user_attr("se", outcome.se)
+    trial.set_user_attr("seconds", outcome.seconds)
+    if outcome.run_id:
+        trial.set_user_attr("mlflow_run_id", outcome.run_id)
+    if outcome.pruned:
+        study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+        echo(f"trial {trial.number:>3} {schedule:<24} pruned at rung {outcome.rung + 1}: {outcome.value:6.1f} "
+             f"({outcome.seconds:.0f} s)")
+    else:
+        study.tell(trial, outcome.value)
+        echo(f"trial {trial.number:>3} {schedule:<24} score {outcome.value:6.1f} ± {outcome.se:4.1f} "
+             f"({outcome.seconds:.0f} s)")
+
+
+def _echo_best(study, refs, echo) -> None:
+    complete = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    if complete:
+        best = max(complete, key=lambda t: t.value)
+        echo(f"    best so far: {best.user_attrs['schedule']} {best.value:.1f} (trial {best.number})")
+
+
+def ranked(study: optuna.Study) -> list[dict]:
+    """Completed trials best first, one row per schedule, with the difference from DV."""
+    complete = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    dv = next((t.value for t in complete if t.user_attrs.get("reference") == "DV"), None)
+    best: dict[str, optuna.trial.FrozenTrial] = {}
+    for t in complete:
+        s = t.user_attrs["schedule"]
+        if s not in best or t.value > best[s].value:
+            best[s] = t
+    rows = []
+    for rank, t in enumerate(sorted(best.values(), key=lambda t: -t.value), 1):
+        rows.append({"rank": rank, "schedule": t.user_attrs["schedule"], "score": t.value,
+                     "se": t.user_attrs.get("se", 0.0), "vs_dv": None if dv is None else t.value - dv,
+                     "reference": t.user_attrs.get("reference", ""), "trial": t.number,
+                     "scores": t.user_attrs.get("scores", {})})
+    return rows
+
+
+def _summary_metrics(study, parent, refs) -> None:
+    rows = ranked(study)
+    if rows:
+        parent.metrics({"best/score": rows[0]["score"], "best/se": rows[0]["se"],
+                        "trials/complete": len(rows),
+                        "trials/pruned": sum(t.state == optuna.trial.TrialState.PRUNED and "constraint" not in t.user_attrs
+                                             for t in study.get_trials(deepcopy=False)),
+                        "trials/failed": sum(t.state == optuna.trial.TrialState.FAIL and "interrupted" not in t.user_attrs
+                                             for t in study.get_trials(deepcopy=False))})
+        parent.tags({"mdd.best_schedule": rows[0]["schedule"]})
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = [f"{'rank':>4}  {'schedule':<28} {'score':>14}  {'vs DV':>7}  note",
+             f"{'-' * 4}  {'-' * 28} {'-' * 14}  {'-' * 7}  ----"]
+    for r in rows:
+        vs = "" if r["vs_dv"] is None else f"{r['vs_dv']:+7.1f}"
+        lines.append(f"{r['rank']:>4}  {r['schedule']:<28} {r['score']:7.1f} ± {r['se']:4.1f}  {vs:>7}  {r['reference']}")
+    return "\n".join(lines)

@@ -1,0 +1,144 @@
+"""One sweep trial: train a schedule on every task of a domain, evaluate, report to the pruner.
+
+Training runs in rungs (``stop_after``); between rungs a short evaluation feeds the pruner,
+so hopeless schedules stop early and the full budget goes to promising ones. Each (task, seed)
+trains in its own run directory, so a retried or resumed trial continues from its checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from mdd import checkpoint, tracking
+from mdd.config import resolve
+from mdd.data import loaders
+from mdd.evaluate import evaluate
+from mdd.report.figures import schedule_diagram
+from mdd.schedule import Schedule
+from mdd.tasks import get_task
+from mdd.train import train
+
+
+class Reporter(Protocol):
+    def report(self, number: int, value: float, step: int) -> bool:
+        """Record an intermediate value; True when the trial should stop (pruned)."""
+
+
+@dataclass
+class TrialSpec:
+    number: int
+    schedule: str
+    tasks: list[str]
+    datasets: dict[str, str]
+    profile: str
+    overrides: dict = field(default_factory=dict)
+    seeds: list[int] = field(default_factory=lambda: [0])
+    rungs: int = 3
+    rung_episodes: int = 5
+    episodes: int = 20
+    work_dir: str = "."
+    experiment: str = "mdd-sweep"
+    parent_run_id: str | None = None
+    track: bool = True
+
+
+@dataclass
+class TrialResult:
+    number: int
+    schedule: str
+    pruned: bool
+    value: float  # mean normalized score over the domain's tasks (the last rung's, if pruned)
+    se: float
+    scores: dict[str, dict[str, float]]  # task -> {"mean", "se", "episodes"}
+    rung: int
+    seconds: float
+    run_id: str | None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def rung_steps(total: int, rungs: int) -> list[int]:
+    return sorted({max(1, math.ceil(total * (r + 1) / rungs)) for r in range(rungs)})
+
+
+def _summaries(per_task: dict[str, list[float]]) -> tuple[float, float, dict[str, dict[str, float]]]:
+    scores = {}
+    for name, values in per_task.items():
+        x = np.asarray(values, float)
+        se = float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
+        scores[name] = {"mean": float(x.mean()), "se": se, "episodes": len(x)}
+    means = [s["mean"] for s in scores.values()]
+    se = math.sqrt(sum(s["se"] ** 2 for s in scores.values())) / len(scores)
+    return float(np.mean(means)), se, scores
+
+
+def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
+    start = time.perf_counter()
+    schedule = Schedule.parse(spec.schedule)
+    tasks = [get_task(name) for name in spec.tasks]
+    for task in tasks:
+        task.validate_schedule(schedule)
+    datasets = {t.name: loaders.load_dataset(spec.datasets[t.name]) for t in tasks}
+    cfgs = {(t.name, seed): resolve(spec.profile, t.overrides_for(spec.profile), {**spec.overrides, "train.seed": seed})
+            for t in tasks for seed in spec.seeds}
+    total = next(iter(cfgs.values())).train.steps
+    stops = rung_steps(total, spec.rungs)
+    work = Path(spec.work_dir)
+    params = {"trial": spec.number, "schedule": str(schedule), "jumps": json.dumps(list(schedule.jumps)),
+              "horizon": schedule.horizon, "span": schedule.span, "profile": spec.profile,
+              "seeds": json.dumps(spec.seeds), "tasks": ",".join(spec.tasks), "rungs": len(stops),
+              **{f"override.{k}": v for k, v in spec.overrides.items()}}
+    tags = {"mdd.schedule": str(schedule), "mdd.profile": spec.profile, "mdd.kind": "trial",
+            "mdd.trial": str(spec.number)}
+
+    def evaluate_all(episodes: int) -> dict[str, list[float]]:
+        per_task: dict[str, list[float]] = {t.name: [] for t in tasks}
+        for t in tasks:
+            for seed in spec.seeds:
+                res = evaluate(work / t.name / f"seed{seed}", episodes, seed=1000 + seed, progress=False,
+                               track=spec.track)
+                per_task[t.name].extend(res.normalized)
+        return per_task
+
+    with tracking.run(spec.experiment, run_name=f"trial {spec.number} {schedule}", params=params, tags=tags,
+                      parent_run_id=spec.parent_run_id, enabled=spec.track) as trial_run:
+        with tempfile.TemporaryDirectory() as tmp:
+            for fig in schedule_diagram({str(schedule): schedule}, Path(tmp) / "schedule"):
+                trial_run.artifact(str(fig))
+        for rung, stop in enumerate(stops):
+            for t in tasks:
+                for seed in spec.seeds:
+                    run_dir = work / t.name / f"seed{seed}"
+                    train(t, schedule, cfgs[(t.name, seed)], datasets[t.name], run_dir,
+                          resume=(run_dir / checkpoint.NAME).exists(), profile=spec.profile,
+                          dataset_source=spec.datasets[t.name], progress=False, track=spec.track,
+                          stop_after=stop, experiment=spec.experiment, parent_run_id=trial_run.run_id,
+                          extra_tags={"mdd.trial": str(spec.number), "mdd.seed": str(seed)})
+            if rung == len(stops) - 1:
+                break
+            value, se, scores = _summaries(evaluate_all(spec.rung_episodes))
+            trial_run.metrics({"rung/score": value}, step=stop)
+            if reporter is not None and reporter.report(spec.number, value, rung):
+                seconds = time.perf_counter() - start
+                trial_run.tags({"mdd.state": "pruned"})
+                trial_run.metrics({"time/seconds": seconds})
+                return TrialResult(spec.number, str(schedule), True, value, se, scores, rung, seconds, trial_run.run_id)
+        value, se, scores = _summaries(evaluate_all(spec.episodes))
+        seconds = time.perf_counter() - start
+        metrics = {"score/mean": value, "score/se": se, "time/seconds": seconds}
+        for name, s in scores.items():
+            metrics[f"score/{name}"] = s["mean"]
+            metrics[f"score_se/{name}"] = s["se"]
+        trial_run.metrics(metrics, step=total)
+        trial_run.tags({"mdd.state": "complete"})
+        return TrialResult(spec.number, str(schedule), False, value, se, scores, len(stops) - 1, seconds,
+                           trial_run.run_id)

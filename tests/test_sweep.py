@@ -1,0 +1,114 @@
+"""Sweeps on the smoke profile, restricted to maze2d-umaze to stay fast."""
+
+import json
+
+import optuna
+import pytest
+
+from mdd.cli import resolve_dataset, sweep_main
+from mdd.sweep.runner import SweepOptions, ranked, run_sweep
+from mdd.sweep.space import space_for
+from mdd.tasks import get_task
+
+SMALL = ["--profile", "smoke", "--tasks", "maze2d-umaze", "--no-mlflow"]
+
+
+def options(tmp_path, trials, **kw):
+    space = space_for("maze2d").with_overrides(profile="smoke", span_min=100)
+    kw = {"use_ray": False, "track": False, "tasks": ["maze2d-umaze"], **kw}
+    return SweepOptions(domain="maze2d", trials=trials, space=space, out=tmp_path / "sweep", **kw)
+
+
+def ensure(task):
+    return resolve_dataset(task, None, 2000, progress=False)[1]
+
+
+def states(study):
+    return [t.state.name for t in study.trials]
+
+
+def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path):
+    study = run_sweep(options(tmp_path, 3), ensure, echo=lambda s: None)
+    trials = study.trials
+    assert trials[0].user_attrs["reference"] == "DV" and trials[0].user_attrs["schedule"] == "15x31"
+    finished = [t for t in trials if t.state.name in ("COMPLETE", "PRUNED")]
+    assert len(finished) == 3
+    rows = ranked(study)
+    dv = next(r for r in rows if r["reference"] == "DV")
+    assert dv["vs_dv"] == 0.0
+    assert all("maze2d-umaze" in r["scores"] for r in rows)
+    # Every trial trained in its own directory with a checkpoint per task and seed.
+    for t in finished:
+        assert (tmp_path / "sweep" / "trials" / f"{t.number:04d}" / "maze2d-umaze" / "seed0" / "checkpoint.pt").exists()
+
+
+def test_constraint_violations_are_recorded_and_not_trained(tmp_path):
+    opts = options(tmp_path, 2)
+    opts.space = opts.space.with_overrides(span_min=400, span_max=430, jump_low=2, jump_high=30)
+    study = run_sweep(opts, ensure, echo=lambda s: None)
+    violated = [t for t in study.trials if "constraint" in t.user_attrs]
+    assert violated and all(t.state.name == "PRUNED" for t in violated)
+    for t in violated:
+        assert not (tmp_path / "sweep" / "trials" / f"{t.number:04d}").exists()
+    trained = [t for t in study.trials if "constraint" not in t.user_attrs]
+    assert len(trained) == 2
+
+
+def test_resume_marks_interrupted_trials_and_loses_no_finished_one(tmp_path):
+    study = run_sweep(options(tmp_path, 2), ensure, echo=lambda s: None)
+    finished_before = {t.number: t.value for t in study.trials if t.state.name == "COMPLETE"}
+    # Simulate a driver killed while a trial ran: a RUNNING trial left in storage.
+    meta = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    stored = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
+    orphan = stored.ask()
+    orphan.suggest_int("segments", 1, 3)
+    orphan.set_user_attr("schedule", "2x31")
+    lines = []
+    resumed = run_sweep(options(tmp_path, 3, resume=True), ensure, echo=lines.append)
+    assert any("interrupted" in line for line in lines)
+    by_number = {t.number: t for t in resumed.trials}
+    assert by_number[orphan.number].state.name == "FAIL" and by_number[orphan.number].user_attrs["interrupted"]
+    for number, value in finished_before.items():  # kept, not repeated
+        assert by_number[number].value == value
+    counted = [t for t in resumed.trials if t.state.name in ("COMPLETE", "PRUNED") and "constraint" not in t.user_attrs]
+    assert len(counted) == 3
+
+
+def test_a_failing_trial_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch):
+    import mdd.sweep.runner as runner
+
+    real = runner.run_trial
+    calls = []
+
+    def flaky(spec, reporter):
+        calls.append(spec.number)
+        if len(calls) == 1:
+            raise RuntimeError("worker exploded")
+        return real(spec, reporter)
+
+    monkeypatch.setattr(runner, "run_trial", flaky)
+    lines = []
+    study = run_sweep(options(tmp_path, 2), ensure, echo=lines.append)
+    failed = [t for t in study.trials if t.state.name == "FAIL"]
+    assert len(failed) == 1 and "worker exploded" in failed[0].user_attrs["error"]
+    assert any("FAILED" in line for line in lines)
+    assert len([t for t in study.trials if t.state.name in ("COMPLETE", "PRUNED")]) == 1
+
+
+@pytest.mark.parametrize("args, words", [
+    (["kitchenette"], "unknown domain 'kitchenette'"),
+    (["maze2d", "--jump-low", "9", "--jump-high", "3"], "jump range [9, 3] is empty"),
+    (["maze2d", "--tasks", "maze2d-tiny"], "'maze2d-tiny' is not a maze2d task"),
+    (["maze2d", "--space", "/nonexistent.yaml"], "does not exist"),
+])
+def test_bad_sweep_input_is_one_line_and_exit_2(capsys, tmp_path, args, words):
+    domain, *rest = args
+    code = sweep_main([domain, *SMALL, *rest, "--no-ray", "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and words in err
+    assert not (tmp_path / "s").exists()
+
+
+def test_resume_without_a_sweep_and_restart_over_one(capsys, tmp_path):
+    assert sweep_main(["maze2d", *SMALL, "--no-ray", "--out", str(tmp_path / "s"), "--resume"]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
