@@ -112,3 +112,19 @@ def test_bad_sweep_input_is_one_line_and_exit_2(capsys, tmp_path, args, words):
 def test_resume_without_a_sweep_and_restart_over_one(capsys, tmp_path):
     assert sweep_main(["maze2d", *SMALL, "--no-ray", "--out", str(tmp_path / "s"), "--resume"]) == 2
     assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_sweep_on_local_ray_with_two_workers(tmp_path, capsys):
+    """The default path: local Ray started and stopped by the sweep, the pruner behind an actor."""
+    code = sweep_main(["maze2d", *SMALL, "--trials", "2", "--workers", "2", "--span-min", "100",
+                       "--out", str(tmp_path / "s")])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert out.count("trial ") >= 2 and "rank" in out and "15x31" in out
+    meta = json.loads((tmp_path / "s" / "sweep.json").read_text())
+    study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
+    done = [t for t in study.trials if t.state.name in ("COMPLETE", "PRUNED")]
+    assert len(done) == 2
+    import ray
+
+    assert not ray.is_initialized()

@@ -4,33 +4,43 @@ import torch
 
 from conftest import make_dataset
 from mdd.data.windows import ValueSpec, WindowDataset, monte_carlo_values, path_bounds
+from mdd.errors import DatasetError
 from mdd.schedule import Schedule
 
-GOAL = ValueSpec(mode="goal", discount=1.0, max_path_length=4)
+GOAL = ValueSpec(mode="goal", discount=1.0, max_path_length=5)
 
 
 def goal_dataset():
-    # A goal is reached at step 3; the rest of the stream is cut into chunks of at most 4 steps.
-    rewards = np.zeros(10)
-    rewards[3] = 1
-    return make_dataset(10, rewards=rewards)
+    # Goals are reached at steps 3 and 9; a path is at most the 5 steps that end at a goal.
+    rewards = np.zeros(12)
+    rewards[[3, 9]] = 1
+    return make_dataset(12, rewards=rewards)
 
 
-def test_goal_segmentation_cuts_at_goal_and_max_path_length():
+def test_goal_paths_end_at_goals_and_keep_the_last_max_path_length_steps():
     starts, stops = path_bounds(goal_dataset(), GOAL)
-    assert starts.tolist() == [0, 4, 8]
-    assert stops.tolist() == [4, 8, 10]
+    assert starts.tolist() == [0, 5]  # steps 4 and the tail 10-11 reach no goal in time
+    assert stops.tolist() == [4, 10]
 
 
 def test_goal_values_hand_computed_and_normalized():
     ds = goal_dataset()
     starts, stops = path_bounds(ds, GOAL)
     values = monte_carlo_values(ds, GOAL, starts, stops)
-    assert values.tolist() == [-3, -2, -1, 0, -4, -3, -2, -1, -2, -1]
+    assert values[[0, 1, 2, 3]].tolist() == [-3, -2, -1, 0]
+    assert values[5:10].tolist() == [-4, -3, -2, -1, 0]
     w = WindowDataset(ds, Schedule.parse("2x2"), GOAL)
-    expected = [-0.5, 0, 0.5, 1, -1, -0.5, 0, 0.5, 0, 0.5]  # min-max to [-1, 1] over (-4, 0)
-    np.testing.assert_allclose(w.values.numpy(), expected, atol=1e-6)
+    assert len(w) == 9 and sorted(w.valid_starts.tolist()) == [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    # min-max to [-1, 1] over (-4, 0)
+    np.testing.assert_allclose(w.values[[0, 1, 2, 3, 5, 9]].numpy(), [-0.5, 0, 0.5, 1, -1, 1], atol=1e-6)
     assert (w.value_min, w.value_max) == (-4.0, 0.0)
+    starts = w.sample_starts(200, torch.Generator().manual_seed(0))
+    assert set(starts.tolist()) <= {0, 1, 2, 3, 5, 6, 7, 8, 9}
+
+
+def test_a_dataset_that_never_reaches_a_goal_is_rejected():
+    with pytest.raises(DatasetError, match="never reaches the goal"):
+        path_bounds(make_dataset(6), GOAL)
 
 
 def dv_stride_window(obs, start, stop, t, stride, horizon):
@@ -46,10 +56,9 @@ def test_uniform_schedule_equals_dv_stride_windows(stride, horizon):
     ds = goal_dataset()
     w = WindowDataset(ds, Schedule.uniform(stride, horizon), GOAL)
     starts, stops = path_bounds(ds, GOAL)
-    path_of = np.repeat(np.arange(len(starts)), stops - starts)
     got = w.windows(torch.arange(len(ds))).numpy()
-    for t in range(len(ds)):
-        p = path_of[t]
+    for t in w.valid_starts.tolist():
+        p = np.searchsorted(starts, t, side="right") - 1
         np.testing.assert_array_equal(got[t], dv_stride_window(ds.observations, starts[p], stops[p], t, stride, horizon))
 
 
@@ -58,10 +67,10 @@ def test_hand_computed_windows():
     uniform = WindowDataset(ds, Schedule.parse("2x2"), GOAL)
     first_dim = lambda w, t: w.windows(torch.tensor([t]))[0, :, 0].tolist()
     assert first_dim(uniform, 1) == [1, 3, 3]  # padded with the path's last state (3)
-    assert first_dim(uniform, 4) == [4, 6, 7]
-    assert first_dim(uniform, 9) == [9, 9, 9]
+    assert first_dim(uniform, 5) == [5, 7, 9]
+    assert first_dim(uniform, 8) == [8, 9, 9]
     mixed = WindowDataset(ds, Schedule.parse("1,3"), GOAL)
-    assert first_dim(mixed, 4) == [4, 5, 7]
+    assert first_dim(mixed, 5) == [5, 6, 9]
     assert first_dim(mixed, 0) == [0, 1, 3]
 
 
@@ -79,13 +88,13 @@ def test_episode_values_discounted_with_last_reward_padding():
 def test_inverse_dynamics_pairs_rebase_xy_on_current_state():
     ds = goal_dataset()  # observations[i] = (i, 2i)
     w = WindowDataset(ds, Schedule.parse("2x2"), GOAL, rebase_dims=(0,))
-    cond, actions = w.inverse_dynamics_batch(torch.tensor([2, 4]))
+    cond, actions = w.inverse_dynamics_batch(torch.tensor([2, 5]))
     mean, std = ds.observations.mean(0), ds.observations.std(0) + 1e-6
-    # start 2: next = min(2 + K_1, last of its path = 3) = 3; start 4: next = 6.
-    for row, (t, nxt) in enumerate([(2, 3), (4, 6)]):
+    # start 2: next = min(2 + K_1, last of its path = 3) = 3; start 5: next = 7.
+    for row, (t, nxt) in enumerate([(2, 3), (5, 7)]):
         expected = [0.0, (2 * t - mean[1]) / std[1], (nxt - t) / std[0], (2 * nxt - mean[1]) / std[1]]
         np.testing.assert_allclose(cond[row].numpy(), expected, rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(actions.numpy(), ds.actions[[2, 4]])
+    np.testing.assert_array_equal(actions.numpy(), ds.actions[[2, 5]])
 
 
 def test_sampling_is_vectorized_and_seeded():

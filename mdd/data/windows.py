@@ -22,9 +22,10 @@ from mdd.schedule import Schedule
 class ValueSpec:
     """How a domain turns rewards into Monte-Carlo value targets.
 
-    mode "goal" (Maze2D, AntMaze): a path ends at a goal-reaching step (reward >= 1), at an
-    episode boundary, or after ``max_path_length`` steps; each step earns reward - 1, the steps
-    past the end count as at the goal (0), discount 1.
+    mode "goal" (Maze2D, AntMaze): a path is the stretch of at most ``max_path_length`` steps
+    that ends at a goal-reaching step (reward >= 1); steps that reach no goal before the next
+    episode boundary belong to no path and start no window. Each step earns reward - 1, the
+    steps past the end count as at the goal (0), discount 1.
     mode "episode" (Kitchen): a path is an episode (ends at terminals/timeouts); the value is the
     discounted return over ``max_path_length`` steps, the last reward repeating past the end.
     """
@@ -35,35 +36,32 @@ class ValueSpec:
 
 
 def path_bounds(ds: Dataset, spec: ValueSpec) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end (exclusive) indices of the paths the stream is cut into."""
-    n = len(ds)
+    """Start and end (exclusive) indices of the paths that windows are drawn from."""
+    if spec.mode not in ("goal", "episode"):
+        raise DatasetError(f"unknown value mode {spec.mode!r}")
+    goal = ds.rewards >= 1.0
     ends = ds.terminals | ds.timeouts
     if spec.mode == "goal":
-        ends = ends | (ds.rewards >= 1.0)
-    elif spec.mode != "episode":
-        raise DatasetError(f"unknown value mode {spec.mode!r}")
+        ends = ends | goal
     ends = ends.copy()
     ends[-1] = True
     stops = np.flatnonzero(ends) + 1
     starts = np.concatenate([[0], stops[:-1]])
     if spec.mode == "goal":
-        # Split every natural segment into chunks of at most max_path_length steps.
-        lengths = stops - starts
-        chunks = -(-lengths // spec.max_path_length)
-        seg = np.repeat(np.arange(len(starts)), chunks)
-        within = np.arange(len(seg)) - np.repeat(np.cumsum(chunks) - chunks, chunks)
-        starts = starts[seg] + within * spec.max_path_length
-        stops = np.minimum(starts + spec.max_path_length, stops[seg])
-    assert stops[-1] == n
+        keep = goal[stops - 1]
+        starts, stops = starts[keep], stops[keep]
+        starts = np.maximum(starts, stops - spec.max_path_length)
+        if len(starts) == 0:
+            raise DatasetError("dataset never reaches the goal (no reward >= 1): no value targets can be built")
     return starts, stops
 
 
 def monte_carlo_values(ds: Dataset, spec: ValueSpec, starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
-    """Un-normalized value of every step."""
+    """Un-normalized value of every step on a path (0 elsewhere)."""
     rewards = ds.rewards.astype(np.float64)
     if spec.mode == "goal":
         rewards = rewards - 1.0
-    values = np.empty(len(ds), dtype=np.float64)
+    values = np.zeros(len(ds), dtype=np.float64)
     gamma = spec.discount
     for a, b in zip(starts, stops):
         r = rewards[a:b]
@@ -92,11 +90,15 @@ class WindowDataset:
         starts, stops = path_bounds(ds, spec)
         lengths = stops - starts
         self.num_paths = len(starts)
-        last = np.repeat(stops - 1, lengths)
+        valid = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(lengths.sum())
+        last = np.zeros(len(ds), dtype=np.int64)
+        last[valid] = np.repeat(stops - 1, lengths)
         values = monte_carlo_values(ds, spec, starts, stops)
-        self.value_min, self.value_max = float(values.min()), float(values.max())
+        self.value_min, self.value_max = float(values[valid].min()), float(values[valid].max())
         scale = max(self.value_max - self.value_min, 1e-8)
-        normalized = 2.0 * (values - self.value_min) / scale - 1.0
+        on_path = np.zeros(len(ds), dtype=bool)
+        on_path[valid] = True
+        normalized = np.where(on_path, 2.0 * (values - self.value_min) / scale - 1.0, 0.0)
 
         obs = ds.observations.astype(np.float32)
         self.state_mean = obs.mean(0)
@@ -106,13 +108,15 @@ class WindowDataset:
         self.obs = t(obs)
         self.actions = t(ds.actions)
         self.last_index = t(last, torch.long)
+        self.valid_starts = t(valid, torch.long)
         self.values = t(normalized)
         self.offsets = t(schedule.offsets, torch.long)
         self.mean = t(self.state_mean)
         self.std = t(self.state_std)
 
     def __len__(self) -> int:
-        return len(self.obs)
+        """Number of window starts (steps that lie on a path)."""
+        return len(self.valid_starts)
 
     def window_indices(self, starts: torch.Tensor) -> torch.Tensor:
         """(B, H) step indices of the planned states for window starts (B,)."""
@@ -130,7 +134,8 @@ class WindowDataset:
         return states * self.std + self.mean
 
     def sample_starts(self, batch: int, generator: torch.Generator) -> torch.Tensor:
-        return torch.randint(len(self.obs), (batch,), generator=generator, device=self.device)
+        pick = torch.randint(len(self.valid_starts), (batch,), generator=generator, device=self.device)
+        return self.valid_starts[pick]
 
     def planner_batch(self, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalized windows (B, H, D) and their normalized values (B,)."""
