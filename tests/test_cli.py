@@ -80,7 +80,7 @@ def test_end_to_end_smoke(capsys, tmp_path):
     """Generate a tiny dataset, train a few steps, evaluate 2 episodes: well under a minute."""
     start = time.perf_counter()
     data = tmp_path / "umaze.hdf5"
-    assert data_main(["generate", "maze2d-umaze", "--steps", "2000", "--out", str(data), "--quiet"]) == 0
+    assert data_main(["generate", "maze2d-umaze", "--steps", "4000", "--out", str(data), "--quiet"]) == 0
     run = tmp_path / "run"
     assert train_main(["maze2d-umaze", "--schedule", "5x10,20x21", "--profile", "smoke", "--dataset", str(data),
                        "--out", str(run), "--quiet"]) == 0

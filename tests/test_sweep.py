@@ -20,7 +20,7 @@ def options(tmp_path, trials, **kw):
 
 
 def ensure(task):
-    return resolve_dataset(task, None, 2000, progress=False)[1]
+    return resolve_dataset(task, None, 4000, progress=False)[1]
 
 
 def states(study):

@@ -13,11 +13,12 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import optuna
 
 from mdd import tracking
+from mdd.config import resolve
 from mdd.errors import ConfigError, MddError
 from mdd.paths import data_dir, default_tracking_uri
 from mdd.schedule import Schedule
@@ -89,7 +90,7 @@ class LocalReporter:
         return trial.should_prune()
 
 
-class Executor:
+class Executor(Protocol):
     """Runs trial specs; ``poll`` returns finished (number, result-or-exception) pairs."""
 
     def submit(self, spec: TrialSpec) -> None: ...
@@ -99,7 +100,7 @@ class Executor:
     def shutdown(self) -> None: ...
 
 
-class InProcessExecutor(Executor):
+class InProcessExecutor:
     """Sequential, in the driver's process: for debugging and tests (``--no-ray``)."""
 
     def __init__(self, reporter: LocalReporter):
@@ -121,7 +122,7 @@ class InProcessExecutor(Executor):
         pass
 
 
-class RayExecutor(Executor):
+class RayExecutor:
     def __init__(self, opts: SweepOptions, storage_url: str, study_name: str, cpus: int, gpus: float):
         import ray
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
@@ -251,8 +252,6 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         raise ConfigError(f"{space.source}: horizon {space.horizon} is not the {opts.domain} horizon {tasks[0].horizon}")
     if opts.trials < 1 or opts.workers < 1 or opts.seeds < 1:
         raise ConfigError("--trials, --workers and --seeds must be >= 1")
-    from mdd.config import resolve
-
     profile_cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **opts.overrides})
     meta, storage = _prepare_dir(opts)
     try:
@@ -271,8 +270,8 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
                                 skip_if_exists=True)
     else:
         for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
-            study._storage.set_trial_user_attr(t._trial_id, "interrupted", True)
-            study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
+            optuna.trial.Trial(study, t._trial_id).set_user_attr("interrupted", True)
+            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
             attrs = {k: v for k, v in t.user_attrs.items() if k in ("reference", "schedule")}
             attrs["resume_dir"] = t.user_attrs.get("work_dir", "")
             study.enqueue_trial(t.params, user_attrs=attrs)
