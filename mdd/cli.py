@@ -220,6 +220,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
                             tasks=args.tasks.split(",") if args.tasks else None)
 
         def ensure_dataset(task) -> str:
+            task.reference_scores()  # computed once here rather than by every worker
             return resolve_dataset(task, None, cfg.data.size or None)[1]
 
         start = time.perf_counter()

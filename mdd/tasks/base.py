@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -86,7 +87,7 @@ class Task(ABC):
             ref = self.compute_reference_scores(episodes)
             cache[key] = {"random": ref.random, "expert": ref.expert, "episodes": ref.episodes}
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".json.partial")
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")  # workers may race here
             tmp.write_text(json.dumps(cache, indent=1, sort_keys=True))
             tmp.replace(path)
         return ReferenceScores(**cache[key])
