@@ -128,3 +128,14 @@ def test_sweep_on_local_ray_with_two_workers(tmp_path, capsys):
     import ray
 
     assert not ray.is_initialized()
+
+
+def test_a_schedule_measured_before_is_not_trained_again(tmp_path):
+    opts = options(tmp_path, 3)
+    opts.space = opts.space.with_overrides(min_segments=1, max_segments=1, jump_low=15, jump_high=15, span_min=None)
+    lines = []
+    study = run_sweep(opts, ensure, echo=lines.append)  # only 15x31 exists in this space
+    dupes = [t for t in study.trials if "duplicate_of" in t.user_attrs]
+    assert len(dupes) == 2 and all(t.value == study.trials[0].value for t in dupes)
+    assert sum("duplicate of trial 0" in line for line in lines) == 2
+    assert not (tmp_path / "sweep" / "trials" / "0001").exists()

@@ -264,6 +264,8 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         raise MddError(f"cannot open Optuna storage {storage} ({exc.__class__.__name__})") from None
 
     refs = references(space, tasks)
+    if opts.resume:  # a restarted seeded sampler would replay the proposals it made before the kill
+        study.sampler = _sampler(space, opts.seed + len(study.trials))
     if not opts.resume:
         for label, sched in refs.items():
             study.enqueue_trial(space.params_for(sched), user_attrs={"reference": label, "schedule": str(sched)},
@@ -305,8 +307,7 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
     tasks = [t.name for t in opts.domain_tasks()]
     resamples = 0
     while True:
-        finished = len(_finished(study))
-        while finished + len(running) < opts.trials and len(running) < opts.workers:
+        while len(_finished(study)) + len(running) < opts.trials and len(running) < opts.workers:
             trial = study.ask()
             try:
                 # References (DV, the paper's MDD) are trained whatever the space's constraints say.
@@ -323,6 +324,15 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
                 continue
             resamples = 0
             trial.set_user_attr("schedule", str(schedule))
+            done = _completed_schedule(study, str(schedule))
+            if done is not None and "resume_dir" not in trial.user_attrs:
+                # Parameters differ but the schedule was already measured: reuse, don't retrain.
+                trial.set_user_attr("duplicate_of", done.number)
+                for key in ("scores", "se"):
+                    trial.set_user_attr(key, done.user_attrs.get(key))
+                study.tell(trial, done.value)
+                echo(f"trial {trial.number:>3} {str(schedule):<24} duplicate of trial {done.number}: {done.value:6.1f}")
+                continue
             work_dir = trial.user_attrs.get("resume_dir") or str((opts.out / "trials" / f"{trial.number:04d}").resolve())
             trial.set_user_attr("work_dir", work_dir)
             spec = TrialSpec(number=trial.number, schedule=str(schedule), tasks=tasks, datasets=datasets,
@@ -340,6 +350,13 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             trial, schedule, _ = running.pop(number)
             _record(study, trial, schedule, outcome, echo)
             _echo_best(study, refs, echo)
+
+
+def _completed_schedule(study, schedule: str):
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)):
+        if t.user_attrs.get("schedule") == schedule:
+            return t
+    return None
 
 
 def _record(study, trial, schedule: str, outcome, echo) -> None:
