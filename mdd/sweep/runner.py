@@ -71,7 +71,7 @@ def _pruner(space: SearchSpace) -> optuna.pruners.BasePruner:
     return optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=0)
 
 
-def references(space: SearchSpace, tasks) -> dict[str, Schedule]:
+def references(tasks) -> dict[str, Schedule]:
     """DV's uniform stride and, where the paper gives one, its MDD schedule."""
     refs = {"DV": tasks[0].dv_schedule}
     if tasks[0].paper_schedule:
@@ -175,9 +175,6 @@ class _StorageReporter:
         self.study = optuna.load_study(study_name=study_name, storage=storage_url)
         self.ids: dict[int, int] = {}
 
-    def set_trial_id(self, number: int, trial_id: int) -> None:
-        self.ids[number] = trial_id
-
     def report(self, number: int, value: float, step: int) -> bool:
         if number not in self.ids:
             self.ids[number] = next(t._trial_id for t in self.study.get_trials(deepcopy=False) if t.number == number)
@@ -263,7 +260,7 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
     except Exception as exc:
         raise MddError(f"cannot open Optuna storage {storage} ({exc.__class__.__name__})") from None
 
-    refs = references(space, tasks)
+    refs = references(tasks)
     if opts.resume:  # a restarted seeded sampler would replay the proposals it made before the kill
         study.sampler = _sampler(space, opts.seed + len(study.trials))
     if not opts.resume:
@@ -294,16 +291,17 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
                               else InProcessExecutor(reporter))
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
         try:
-            _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, refs, echo,
+            _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, echo,
                    profile_cfg)
         finally:
             executor.shutdown()
-        _summary_metrics(study, parent, refs)
+        _summary_metrics(study, parent)
     return study
 
 
-def _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, refs, echo,
+def _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, echo,
            profile_cfg) -> None:
+    """Keep ``opts.workers`` trials in flight until ``opts.trials`` have finished."""
     tasks = [t.name for t in opts.domain_tasks()]
     resamples = 0
     while True:
@@ -349,7 +347,7 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
         for number, outcome in executor.poll():
             trial, schedule, _ = running.pop(number)
             _record(study, trial, schedule, outcome, echo)
-            _echo_best(study, refs, echo)
+            _echo_best(study, echo)
 
 
 def _completed_schedule(study, schedule: str):
@@ -380,7 +378,7 @@ def _record(study, trial, schedule: str, outcome, echo) -> None:
              f"({outcome.seconds:.0f} s)")
 
 
-def _echo_best(study, refs, echo) -> None:
+def _echo_best(study, echo) -> None:
     complete = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
     if complete:
         best = max(complete, key=lambda t: t.value)
@@ -405,7 +403,7 @@ def ranked(study: optuna.Study) -> list[dict]:
     return rows
 
 
-def _summary_metrics(study, parent, refs) -> None:
+def _summary_metrics(study, parent) -> None:
     rows = ranked(study)
     if rows:
         parent.metrics({"best/score": rows[0]["score"], "best/se": rows[0]["se"],
