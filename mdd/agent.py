@@ -1,8 +1,6 @@
-"""The three networks of a run, built from its config and schedule, with their normalizer."""
+"""The three networks of a run, built from its config and schedule."""
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import torch
 
@@ -10,29 +8,6 @@ from mdd.config import Config
 from mdd.diffusion import DDPM, EMA, VPSDE
 from mdd.models import DiTPlanner, HorizonCritic, InverseDynamicsMLP
 from mdd.schedule import Schedule
-
-
-@dataclass
-class Normalizer:
-    state_mean: torch.Tensor
-    state_std: torch.Tensor
-    value_min: float
-    value_max: float
-
-    def normalize(self, states: torch.Tensor) -> torch.Tensor:
-        return (states - self.state_mean) / self.state_std
-
-    def denormalize(self, states: torch.Tensor) -> torch.Tensor:
-        return states * self.state_std + self.state_mean
-
-    def state_dict(self) -> dict:
-        return {"state_mean": self.state_mean, "state_std": self.state_std,
-                "value_min": self.value_min, "value_max": self.value_max}
-
-    @classmethod
-    def from_state(cls, state: dict) -> "Normalizer":
-        return cls(state["state_mean"].float(), state["state_std"].float(),
-                   float(state["value_min"]), float(state["value_max"]))
 
 
 class Agent:

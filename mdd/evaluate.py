@@ -13,7 +13,8 @@ import numpy as np
 import torch
 
 from mdd import checkpoint, tracking
-from mdd.agent import Agent, Normalizer
+from mdd.agent import Agent
+from mdd.data.windows import Normalizer
 from mdd.config import Config
 from mdd.planner import MCSSPlanner
 from mdd.schedule import Schedule

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mdd.agent import Agent, Normalizer
+from mdd.agent import Agent
+from mdd.data.windows import Normalizer
 from mdd.data.windows import inverse_dynamics_features
 
 

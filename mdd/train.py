@@ -20,7 +20,8 @@ from torch.optim.lr_scheduler import CosineAnnealingLR
 from tqdm.auto import tqdm
 
 from mdd import checkpoint, tracking
-from mdd.agent import Agent, Normalizer
+from mdd.agent import Agent
+from mdd.data.windows import Normalizer
 from mdd.config import Config
 from mdd.data.storage import Dataset
 from mdd.data.windows import WindowDataset
@@ -64,7 +65,7 @@ class Trainer:
 
     @property
     def normalizer(self) -> Normalizer:
-        return Normalizer.from_state(self.windows.normalizer_state())
+        return self.windows.normalizer
 
     def train_step(self) -> dict[str, float]:
         a, g = self.agent, self.generator
@@ -98,7 +99,7 @@ class Trainer:
     def state_dict(self, extra: dict) -> dict:
         return {
             "task": self.task.name, "schedule": str(self.schedule), "config": self.cfg.to_json(),
-            "step": self.step, "agent": self.agent.state_dict(), "normalizer": self.normalizer.state_dict(),
+            "step": self.step, "agent": self.agent.state_dict(), "normalizer": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.normalizer.state_dict().items()},
             "optim": {"planner": self.opt_planner.state_dict(), "critic": self.opt_critic.state_dict(),
                       "invdyn": self.opt_invdyn.state_dict()},
             "lr_sched": {"planner": self.sched_planner.state_dict(), "invdyn": self.sched_invdyn.state_dict()},

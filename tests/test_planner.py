@@ -1,7 +1,8 @@
 import numpy as np
 import torch
 
-from mdd.agent import Agent, Normalizer
+from mdd.agent import Agent
+from mdd.data.windows import Normalizer
 from mdd.config import resolve
 from mdd.planner import MCSSPlanner, select_best
 from mdd.schedule import Schedule

@@ -18,6 +18,31 @@ from mdd.errors import DatasetError
 from mdd.schedule import Schedule
 
 
+@dataclass
+class Normalizer:
+    """State standardization and the value range the critic's targets were scaled from."""
+
+    state_mean: torch.Tensor
+    state_std: torch.Tensor
+    value_min: float
+    value_max: float
+
+    def normalize(self, states: torch.Tensor) -> torch.Tensor:
+        return (states - self.state_mean) / self.state_std
+
+    def denormalize(self, states: torch.Tensor) -> torch.Tensor:
+        return states * self.state_std + self.state_mean
+
+    def state_dict(self) -> dict:
+        return {"state_mean": self.state_mean, "state_std": self.state_std,
+                "value_min": self.value_min, "value_max": self.value_max}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "Normalizer":
+        return cls(state["state_mean"].float(), state["state_std"].float(),
+                   float(state["value_min"]), float(state["value_max"]))
+
+
 @dataclass(frozen=True)
 class ValueSpec:
     """How a domain turns rewards into Monte-Carlo value targets.
@@ -111,8 +136,8 @@ class WindowDataset:
         self.valid_starts = t(valid, torch.long)
         self.values = t(normalized)
         self.offsets = t(schedule.offsets, torch.long)
-        self.mean = t(self.state_mean)
-        self.std = t(self.state_std)
+        self.normalizer = Normalizer(t(self.state_mean), t(self.state_std), self.value_min, self.value_max)
+        self.mean, self.std = self.normalizer.state_mean, self.normalizer.state_std
 
     def __len__(self) -> int:
         """Number of window starts (steps that lie on a path)."""
@@ -128,10 +153,10 @@ class WindowDataset:
         return self.obs[self.window_indices(starts)]
 
     def normalize(self, states: torch.Tensor) -> torch.Tensor:
-        return (states - self.mean) / self.std
+        return self.normalizer.normalize(states)
 
     def denormalize(self, states: torch.Tensor) -> torch.Tensor:
-        return states * self.std + self.mean
+        return self.normalizer.denormalize(states)
 
     def sample_starts(self, batch: int, generator: torch.Generator) -> torch.Tensor:
         pick = torch.randint(len(self.valid_starts), (batch,), generator=generator, device=self.device)
@@ -147,9 +172,6 @@ class WindowDataset:
         cond = inverse_dynamics_features(self.obs[starts], self.obs[nxt], self.mean, self.std, self.rebase_dims)
         return cond, self.actions[starts]
 
-    def normalizer_state(self) -> dict[str, torch.Tensor | float]:
-        return {"state_mean": self.mean.cpu(), "state_std": self.std.cpu(),
-                "value_min": self.value_min, "value_max": self.value_max}
 
 
 def inverse_dynamics_features(s_t: torch.Tensor, s_next: torch.Tensor, mean: torch.Tensor,
