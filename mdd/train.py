@@ -21,10 +21,9 @@ from tqdm.auto import tqdm
 
 from mdd import checkpoint, tracking
 from mdd.agent import Agent
-from mdd.data.windows import Normalizer
 from mdd.config import Config
 from mdd.data.storage import Dataset
-from mdd.data.windows import WindowDataset
+from mdd.data.windows import Normalizer, WindowDataset
 from mdd.errors import CheckpointError
 from mdd.schedule import Schedule
 from mdd.tasks.base import Task
