@@ -27,7 +27,7 @@ def _load_all() -> None:
     global _loaded
     if not _loaded:
         for info in pkgutil.iter_modules(__path__):
-            if info.name != "base":
+            if info.name != "base":  # a domain may be a module or a package
                 importlib.import_module(f"{__name__}.{info.name}")
         _loaded = True
 
@@ -45,8 +45,9 @@ def get_task(name: str) -> Task:
 
 
 def domain_tasks(domain: str) -> list[Task]:
+    """The domain's benchmark tasks (those its sweeps train and its tables report)."""
     _load_all()
-    tasks = [t for t in _TASKS.values() if t.domain == domain]
+    tasks = [t for t in _TASKS.values() if t.domain == domain and t.benchmark]
     if not tasks:
         domains = sorted({t.domain for t in _TASKS.values()})
         raise MddError(f"unknown domain {domain!r}: choose one of {', '.join(domains)}")

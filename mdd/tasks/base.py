@@ -45,6 +45,7 @@ class Task(ABC):
     default_dataset_size: int
     rebase_dims: tuple[int, ...] = ()
     paper_schedule: str | None = None  # the paper's MDD schedule for the domain, if it gives one
+    benchmark: bool = True  # part of the domain's sweeps and tables (False: a dataset-only task)
     # Per-profile config overrides (e.g. {"paper": {"plan.candidates": 150}}).
     profile_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 

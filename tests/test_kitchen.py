@@ -1,0 +1,111 @@
+import h5py
+import numpy as np
+import pytest
+
+from mdd.cli import data_main, eval_main, train_main
+from mdd.data import storage
+from mdd.errors import MddError
+from mdd.tasks import domain_tasks, get_task
+from mdd.tasks.kitchen import (COMPOSITIONS, SUBTASKS, TARGETS, demo_sequence, make_env, run_demo)
+
+from test_cli import one_line_error
+
+
+def test_registry_has_partial_and_mixed_with_dv_settings():
+    assert [t.name for t in domain_tasks("kitchen")] == ["kitchen-mixed", "kitchen-partial"]
+    complete = get_task("kitchen-complete")  # generated on demand, not part of the tables
+    assert not complete.benchmark
+    for t in domain_tasks("kitchen"):
+        assert t.obs_dim == 59 and t.act_dim == 9 and t.episode_steps == 280
+        assert str(t.dv_schedule) == "4x31" and t.paper_schedule == "4x10,6x21"
+        assert t.validate_schedule("4x10,6x21").span == 166
+        assert t.value.mode == "episode" and t.value.discount == 0.997
+        assert t.overrides_for("paper")["plan.candidates"] == 150
+        ref = t.reference_scores()
+        assert ref.normalize(4.0) == pytest.approx(100.0) and ref.normalize(1.0) == pytest.approx(25.0)
+
+
+def test_env_observation_is_the_full_59_dims():
+    env = make_env()
+    obs, _ = env.reset(seed=0)
+    assert obs["observation"].shape == (59,)
+    env.close()
+
+
+@pytest.mark.parametrize("composition", COMPOSITIONS)
+def test_compositions_follow_d4rl(composition):
+    rng = np.random.default_rng(0)
+    seqs = [demo_sequence(composition, rng) for _ in range(200)]
+    full = [set(s) == set(TARGETS) for s in seqs]
+    assert all(len(s) == 4 and len(set(s)) == 4 and set(s) <= set(SUBTASKS) for s in seqs)
+    if composition == "complete":
+        assert all(s == list(TARGETS) for s in seqs)
+    elif composition == "partial":
+        assert 0.3 < np.mean(full) < 0.7  # some demos solve the four targets, the others do not
+    else:
+        assert not any(full) and all(set(s) & set(TARGETS) for s in seqs)
+
+
+def test_unknown_subtask_or_composition_is_a_user_error():
+    with pytest.raises(MddError, match="unknown kitchen subtask 'toaster'"):
+        make_env(("microwave", "toaster"))
+    with pytest.raises(MddError, match="unknown kitchen composition 'all'"):
+        demo_sequence("all", np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("subtask", ["microwave", "light switch", "bottom burner"])
+def test_scripted_expert_completes_a_subtask(subtask):
+    env = make_env(tuple(SUBTASKS), terminate_on_tasks_completed=False)
+    demo = run_demo(env, [subtask], seed=3, rng=np.random.default_rng(3))
+    env.close()
+    k = SUBTASKS.index(subtask)
+    assert demo["completed"][-1, k]  # the env's own completion test
+    assert not demo["completed"][0].any()
+    assert (demo["subtask"][:5] == k).all()
+    assert np.abs(demo["actions"]).max() <= 1.0
+
+
+def test_generated_dataset_follows_the_format(tmp_path):
+    task = get_task("kitchen-complete")
+    ds = task.generate_dataset(1, seed=0, progress=False)
+    assert ds.obs_dim == 59 and ds.act_dim == 9 and len(ds) <= 280
+    assert ds.timeouts[-1] and ds.timeouts.sum() == 1 and not ds.terminals.any()
+    assert ds.infos["completed"].shape == (len(ds), 7)
+    # rewards count the evaluation targets completed so far: non-decreasing, 0..4
+    assert (np.diff(ds.rewards) >= 0).all() and ds.rewards.max() <= 4
+    targets = [SUBTASKS.index(t) for t in TARGETS]
+    np.testing.assert_array_equal(ds.rewards, ds.infos["completed"][:, targets].sum(1))
+    assert ds.meta["composition"] == "complete" and ds.meta["env_id"] == "FrankaKitchen-v1"
+    path = tmp_path / "k.hdf5"
+    storage.save(ds, path)
+    back = storage.load(path)
+    np.testing.assert_array_equal(back.observations, ds.observations)
+    np.testing.assert_array_equal(back.infos["completed"], ds.infos["completed"])
+
+
+def test_evaluation_scores_completed_targets():
+    task = get_task("kitchen-partial")
+    scores = task.run_episodes(lambda obs: np.zeros((len(obs), 9)), episodes=2, num_envs=2, progress=False)
+    assert scores.shape == (2,) and (scores == 0).all()
+
+
+def test_cli_generates_with_episodes_and_rejects_bad_input(capsys, tmp_path):
+    out = tmp_path / "kp.hdf5"
+    assert data_main(["generate", "kitchen-mixed", "--episodes", "1", "--out", str(out), "--quiet"]) == 0
+    assert storage.load(out).meta["demos"] == 1
+    bad = tmp_path / "bad.hdf5"
+    with h5py.File(bad, "w") as f:
+        for k, v in dict(observations=np.zeros((10, 60)), actions=np.zeros((10, 9)), rewards=np.zeros(10),
+                         terminals=np.zeros(10), timeouts=np.zeros(10)).items():
+            f[k] = v
+    code = train_main(["kitchen-partial", "--profile", "smoke", "--dataset", str(bad), "--out", str(tmp_path / "r")])
+    assert "observations have 60 dims but the task's env has 59" in one_line_error(capsys, code)
+    assert not (tmp_path / "r").exists()
+
+
+def test_train_and_evaluate_end_to_end(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert train_main(["kitchen-partial", "--profile", "smoke", "--schedule", "4x10,6x21",
+                       "--out", str(run), "--no-mlflow", "--quiet"]) == 0
+    assert eval_main([str(run), "--episodes", "1", "--no-mlflow", "--quiet"]) == 0
+    assert "kitchen-partial 4x10,6x21: normalized" in capsys.readouterr().out
