@@ -1,4 +1,4 @@
-"""Console scripts: mdd-data, mdd-train, mdd-eval.
+"""Console scripts: mdd-data, mdd-train, mdd-eval, mdd-sweep, mdd-report.
 
 User errors (unknown task, bad schedule, malformed dataset or config, foreign checkpoint) print
 one line on stderr and exit with code 2.
@@ -230,3 +230,72 @@ def sweep_main(argv: list[str] | None = None) -> int:
         return 0
 
     return _run("mdd-sweep", body, parser, argv)
+
+
+# -- mdd-report ---------------------------------------------------------------------------------
+def report_main(argv: list[str] | None = None) -> int:
+    parser = _Parser(prog="mdd-report", description="Rebuild the paper's tables and figures from the MLflow store.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    tab = sub.add_parser("tables", help="Tables 1 and 2 (Markdown, LaTeX, CSV) and figures")
+    tab.add_argument("--out", type=Path, default=Path("reports"), help="output folder (default: reports/)")
+    tab.add_argument("--store", default=None, help="MLflow tracking URI (default: MLFLOW_TRACKING_URI, else the project's)")
+    tab.add_argument("--sweep", type=Path, action="append", default=None,
+                     help="sweep folder whose Optuna study to plot (repeatable; default: runs/sweeps/*)")
+    tab.add_argument("--no-figures", action="store_true")
+    abl = sub.add_parser("ablations", help="train and evaluate the runs Table 2 still lacks")
+    abl.add_argument("--domain", required=True)
+    abl.add_argument("--profile", default="cpu")
+    abl.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default: the profile's)")
+    abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
+    abl.add_argument("--out", type=Path, default=Path("runs") / "ablations", help="run folders (default: runs/ablations)")
+    abl.add_argument("--dry-run", action="store_true", help="list what is missing and stop")
+
+    def tables_body(args: argparse.Namespace) -> int:
+        from mdd.report.build import build
+
+        markdown, paths = build(args.out, args.store, args.sweep, with_figures=not args.no_figures)
+        print(markdown)
+        print(f"wrote {len(paths)} files under {args.out}/: " + ", ".join(p.name for p in paths))
+        return 0
+
+    def ablations_body(args: argparse.Namespace) -> int:
+        from mdd.config import parse_set_args, resolve
+        from mdd.evaluate import evaluate
+        from mdd.report.build import store_uri
+        from mdd.report.tables import measured_runs, missing_ablations
+        from mdd.schedule import Schedule
+        from mdd.tasks import domain_tasks, get_task
+        from mdd.train import train
+
+        domain_tasks(args.domain)  # unknown domain: one line
+        overrides = parse_set_args(args.set)
+        resolve(args.profile, None, overrides)  # bad profile or override: one line, before any work
+        try:
+            have = measured_runs(store_uri(None))
+        except MddError:
+            have = []  # no store yet: everything is missing
+        todo = missing_ablations(have, args.domain, args.profile)
+        for name, schedule in todo:
+            print(f"missing: {name} {schedule} ({args.profile})")
+        if args.dry_run or not todo:
+            print(f"{len(todo)} runs missing" if todo else "Table 2 has every run for this domain and profile")
+            return 0
+        for name, schedule in todo:
+            task = get_task(name)
+            cfg = resolve(args.profile, task.overrides_for(args.profile), overrides)
+            dataset, source = resolve_dataset(task, None, cfg.data.size or None)
+            run_dir = args.out / name / schedule.replace(",", "_")
+            sched = task.validate_schedule(Schedule.parse(schedule))
+            from mdd import checkpoint
+
+            train(task, sched, cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),
+                  profile=args.profile, dataset_source=source)
+            res = evaluate(run_dir, args.episodes)
+            print(f"{name} {schedule}: normalized {res.normalized_mean:.1f} ± {res.normalized_se:.1f} "
+                  f"({res.episodes} episodes)")
+        return 0
+
+    def body(args: argparse.Namespace) -> int:
+        return tables_body(args) if args.command == "tables" else ablations_body(args)
+
+    return _run("mdd-report", body, parser, argv)

@@ -93,5 +93,6 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
         tracking.log_to_run(run_id, {"eval/normalized_mean": result.normalized_mean,
                                      "eval/normalized_se": result.normalized_se,
                                      "eval/raw_mean": result.raw_mean, "eval/episodes": episodes,
-                                     "eval/seconds": result.seconds}, step=result.step)
+                                     "eval/seconds": result.seconds}, step=result.step,
+                             artifacts=[str(path)])  # per-episode scores, for the report's bootstrap figures
     return result

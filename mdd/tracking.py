@@ -106,9 +106,11 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
 
 
 def log_to_run(run_id: str, values: dict[str, float], tags: dict[str, str] | None = None,
-               step: int | None = None) -> None:
-    """Add metrics (and tags) to an existing run, e.g. an evaluation after training."""
+               step: int | None = None, artifacts: list[str] | None = None) -> None:
+    """Add metrics (and tags, artifacts) to an existing run, e.g. an evaluation after training."""
     tracker = Tracker(run_id)
     tracker.metrics(values, step=step)
     if tags:
         tracker.tags(tags)
+    for path in artifacts or []:
+        tracker.artifact(path)

@@ -40,3 +40,70 @@ def schedule_diagram(schedules: dict[str, Schedule | str], path: str | Path, tit
         fig.savefig(p, dpi=130)
     plt.close(fig)
     return out
+
+
+def _save(fig, path: str | Path) -> list[Path]:
+    path = Path(path).with_suffix("")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = [path.with_suffix(".png"), path.with_suffix(".pdf")]
+    for p in out:
+        fig.savefig(p, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path, title: str,
+                    reps: int = 2000, seed: int = 0) -> list[Path]:
+    """Mean and IQM with 95% stratified-bootstrap intervals (rliable) per row of a domain.
+
+    ``scores``: row label -> task -> per-episode normalized scores. Episodes act as rliable's
+    runs (each task keeps as many as the row's smallest task has), tasks as its strata.
+    """
+    import numpy as np
+    from rliable import library as rly
+    from rliable import metrics
+
+    matrices = {}
+    for label, per_task in scores.items():
+        n = min(len(v) for v in per_task.values())
+        if n:
+            matrices[label] = np.stack([np.asarray(v[:n], float) for v in per_task.values()], axis=1)
+    if not matrices:
+        return []
+    np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
+    point, interval = rly.get_interval_estimates(
+        matrices, lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]), reps=reps)
+    labels = list(matrices)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 0.6 + 0.45 * len(labels)), sharey=True)
+    for k, (ax, name) in enumerate(zip(axes, ("Mean", "IQM"))):
+        for row, label in enumerate(labels):
+            lo, hi = interval[label][0][k], interval[label][1][k]
+            ax.barh(row, hi - lo, left=lo, height=0.6, alpha=0.6)
+            ax.plot([point[label][k]] * 2, [row - 0.3, row + 0.3], color="k", lw=1.5)
+        ax.set_title(name)
+        ax.set_xlabel("normalized score")
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(range(len(labels)), labels)
+    axes[0].invert_yaxis()
+    fig.suptitle(f"{title} (95% stratified-bootstrap CIs, {reps} resamples)")
+    return _save(fig, path)
+
+
+def sweep_figures(study, path_prefix: str | Path) -> list[Path]:
+    """Optuna's optimization history and parameter importances for one sweep study."""
+    import optuna
+    from optuna.visualization import matplotlib as ovm
+
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    out: list[Path] = []
+    if not done:
+        return out
+    ax = ovm.plot_optimization_history(study)
+    out += _save(ax.figure, f"{path_prefix}-history")
+    if len(done) >= 2 and len({tuple(sorted(t.params.items())) for t in done}) >= 2:
+        try:
+            ax = ovm.plot_param_importances(study)
+            out += _save(ax.figure, f"{path_prefix}-importances")
+        except (RuntimeError, ValueError):  # e.g. every parameter constant across the trials
+            plt.close("all")
+    return out

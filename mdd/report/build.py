@@ -1,0 +1,126 @@
+"""`mdd-report tables`: tables (Markdown, LaTeX, CSV) and figures from the MLflow store."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+from mdd.errors import MddError
+from mdd.report import figures, tables
+from mdd.tasks import domain_tasks
+
+SUFFIXES = (".md", ".tex", ".csv")
+
+
+def store_uri(store: str | None) -> str:
+    """The store to read; a local store that does not exist is a user error, not an empty one."""
+    from mdd.paths import default_tracking_uri
+
+    uri = store or default_tracking_uri()
+    local = uri[len("sqlite:///"):] if uri.startswith("sqlite:///") else (
+        uri[len("file://"):] if uri.startswith("file://") else (uri if "://" not in uri else None))
+    if local is not None and not Path(local).exists():
+        raise MddError(f"no MLflow store at {uri}: run mdd-sweep or mdd-train/mdd-eval first, or set MLFLOW_TRACKING_URI")
+    return uri
+
+
+def episode_scores(uri: str, run_ids: list[str]) -> list[float]:
+    """Per-episode normalized scores of runs, from the eval.json each evaluation attached."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    out: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rid in run_ids:
+            try:
+                path = client.download_artifacts(rid, "eval.json", tmp)
+            except Exception:  # evaluated before artifacts were attached: no per-episode scores
+                continue
+            out += json.loads(Path(path).read_text()).get("normalized", [])
+    return out
+
+
+def _write_table(table: tables.Table, stem: Path) -> list[Path]:
+    stem.with_suffix(".md").write_text(tables.to_markdown(table))
+    stem.with_suffix(".tex").write_text(tables.to_latex(table))
+    tables.to_csv(table, stem.with_suffix(".csv"))
+    return [stem.with_suffix(s) for s in SUFFIXES]
+
+
+def _figures(uri: str, t1: tables.Table, work: Path, sweeps: list[Path]) -> list[Path]:
+    out: list[Path] = []
+    for domain in tables.DOMAINS:
+        try:
+            tasks = domain_tasks(domain)
+        except MddError:
+            continue
+        names = [t.name for t in tasks]
+        schedules: dict[str, str] = {"DV": str(tasks[0].dv_schedule)}
+        if tasks[0].paper_schedule:
+            schedules["MDD (paper)"] = tasks[0].paper_schedule
+        rows = [r for r in t1.rows if r.source == "measured" and any(r.cells.get(n) for n in names)]
+        for row in rows:
+            if row.method == "best schedule":
+                for part in row.note.split("; ")[-1].split(", "):
+                    if part.startswith(domain + " "):
+                        schedules["best measured"] = part[len(domain) + 1:]
+        # The bootstrap needs the same tasks in every row: those of the first DV row (else the first row).
+        base = next((r for r in rows if r.method == "DV"), rows[0] if rows else None)
+        common = [n for n in names if base is not None and base.cells.get(n)]
+        per_row: dict[str, dict[str, list[float]]] = {}
+        for row in rows:
+            if not all(row.cells.get(n) for n in common):
+                continue
+            scores = {n: episode_scores(uri, row.cells[n].run_ids) for n in common}
+            if common and all(scores.values()):
+                per_row[f"{row.method} ({row.note.split(';')[0]})"] = scores
+        if per_row:
+            out += figures.score_intervals(per_row, work / f"scores-{domain}", f"{domain} ({', '.join(common)})")
+        out += figures.schedule_diagram(schedules, work / f"schedules-{domain}", title=f"{domain} schedules")
+    for sweep in sweeps:
+        import optuna
+
+        db = sweep / "study.db"
+        if not db.exists():
+            raise MddError(f"{sweep} holds no sweep (no study.db)")
+        storage = f"sqlite:///{db}"
+        for summary in optuna.get_all_study_summaries(storage):
+            study = optuna.load_study(study_name=summary.study_name, storage=storage)
+            out += figures.sweep_figures(study, work / f"sweep-{sweep.name}")
+    return out
+
+
+def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = None,
+          with_figures: bool = True) -> tuple[str, list[Path]]:
+    """Write every table and figure under ``out_dir``; returns the Markdown and the paths written."""
+    uri = store_uri(store)
+    measured = tables.measured_runs(uri)
+    if not measured:
+        raise MddError(f"the MLflow store at {uri} holds no evaluated runs: evaluate a run first "
+                       "(mdd-eval, or mdd-sweep which evaluates its trials)")
+    t1 = tables.build_table1(measured)
+    t2 = tables.build_table2(measured)
+    if sweeps is None:
+        sweeps = sorted(p.parent for p in Path("runs/sweeps").glob("*/study.db"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # Everything is made in a scratch folder beside the output, then moved in: no half-written report.
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".partial-") as tmp:
+        work = Path(tmp)
+        made = _write_table(t1, work / "table1")
+        for domain, t in t2.items():
+            made += _write_table(t, work / f"table2-{domain}")
+        if with_figures:
+            made += _figures(uri, t1, work, sweeps)
+        (work / "sources.json").write_text(json.dumps(
+            {"mlflow_store": uri, "runs": sorted({m.run_id for m in measured}),
+             "published": tables.CITATION}, indent=1))
+        made.append(work / "sources.json")
+        final = []
+        for path in made:
+            dest = out_dir / path.name
+            shutil.move(str(path), dest)
+            final.append(dest)
+    markdown = "\n".join([tables.to_markdown(t1), *[tables.to_markdown(t) for t in t2.values()]])
+    return markdown, final

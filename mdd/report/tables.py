@@ -1,0 +1,350 @@
+"""The paper's Tables 1 and 2, rebuilt from measured runs beside the published numbers.
+
+Published rows are bundled data (``mdd/report/data``, transcribed from the paper). Measured
+rows come from the MLflow store: every training run carries ``mdd.task``, ``mdd.schedule``,
+``mdd.profile`` and ``mdd.dataset_generator`` tags, and its evaluation adds
+``eval/normalized_mean``, ``eval/normalized_se`` and ``eval/episodes``. A cell pools the runs of
+one (row, task): the episode-weighted mean and its standard error. A cell with no run is None
+and renders as an em dash.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from mdd.errors import MddError
+from mdd.schedule import Schedule
+from mdd.tasks import domain_tasks, get_task
+
+CITATION = ("Mixed-Density Diffuser: Efficient Planning with Non-Uniform Temporal Resolution "
+            "(Tables 1 and 2, as published)")
+# Table 1's column groups, in the paper's order.
+DOMAINS = ("kitchen", "antmaze", "maze2d")
+# Table 2's uniform-jump ablations per domain.
+ABLATIONS = {"kitchen": (5, 6), "maze2d": (17, 25)}
+MISSING = "—"
+
+
+@dataclass
+class Cell:
+    mean: float
+    se: float | None = None
+    episodes: int = 0
+    seeds: int = 0
+    run_ids: list[str] = field(default_factory=list)
+    published: str | None = None  # a reported number exactly as the paper prints it
+
+    def text(self) -> str:
+        if self.published is not None:
+            return self.published
+        if self.se is None:
+            return f"{self.mean:.1f}"
+        seeds = f"{self.seeds} seed" + ("s" if self.seeds != 1 else "")
+        return f"{self.mean:.1f} ± {self.se:.1f} (n={self.episodes}, {seeds})"
+
+
+@dataclass
+class Row:
+    method: str
+    source: str  # "reported" (the paper) or "measured"
+    cells: dict[str, Cell | None]  # column -> cell
+    note: str = ""  # which data and profile produced a measured row, or the citation key
+
+
+@dataclass
+class Table:
+    title: str
+    columns: list[str]  # task names, plus "<domain> avg" columns
+    rows: list[Row]
+
+    def averages(self) -> None:
+        """Fill the average columns from the row's cells (only when every task of the domain has one)."""
+        for row in self.rows:
+            for col in self.columns:
+                if not col.endswith(" avg") or row.source == "reported":
+                    continue
+                members = [c for c in self.columns if c.startswith(col[:-4]) and not c.endswith(" avg")]
+                cells = [row.cells.get(c) for c in members]
+                if cells and all(cells):
+                    mean = sum(c.mean for c in cells) / len(cells)
+                    se = math.sqrt(sum((c.se or 0.0) ** 2 for c in cells)) / len(cells)
+                    row.cells[col] = Cell(mean, se, sum(c.episodes for c in cells), max(c.seeds for c in cells),
+                                          [r for c in cells for r in c.run_ids])
+                else:
+                    row.cells[col] = None
+
+
+def _column(csv_key: str) -> str:
+    """Paper CSV column (kitchen_mixed, maze2d_avg) -> table column (kitchen-mixed, maze2d avg)."""
+    if csv_key.endswith("_avg"):
+        return csv_key[:-4] + " avg"
+    domain, rest = csv_key.split("_", 1)
+    return f"{domain}-{rest.replace('_', '-')}"
+
+
+def _read(name: str) -> list[dict[str, str]]:
+    with resources.files("mdd.report").joinpath("data", name).open() as f:
+        return list(csv.DictReader(f))
+
+
+def published_table1() -> list[Row]:
+    rows = []
+    for rec in _read("table1.csv"):
+        cells = {_column(k): (Cell(float(v), published=v.strip()) if v.strip() else None)
+                 for k, v in rec.items() if k not in ("method", "source")}
+        rows.append(Row(rec["method"], "reported", cells, note=rec["source"] or "paper"))
+    return rows
+
+
+def published_table2() -> dict[str, list[Row]]:
+    out: dict[str, dict[str, Row]] = {}
+    for rec in _read("table2.csv"):
+        col = f"{rec['domain']} avg" if rec["task"] == "avg" else _column(rec["task"])
+        row = out.setdefault(rec["domain"], {}).setdefault(rec["method"], Row(rec["method"], "reported", {}, "paper"))
+        row.cells[col] = Cell(float(rec["score"]), published=rec["score"].strip())
+    return {d: list(rows.values()) for d, rows in out.items()}
+
+
+def _columns(domains) -> list[str]:
+    cols = []
+    for d in domains:
+        cols += [_column(k) for k in _read("table1.csv")[0] if k.startswith(d + "_") and not k.endswith("_avg")]
+        cols.append(f"{d} avg")
+    return cols
+
+
+# -- measured runs ---------------------------------------------------------------------------
+@dataclass
+class Measurement:
+    run_id: str
+    task: str
+    schedule: str
+    profile: str
+    data: str  # "generated" or the user's dataset
+    steps: int  # training steps behind the evaluation
+    mean: float
+    se: float
+    episodes: int
+
+
+def measured_runs(store: str | None = None) -> list[Measurement]:
+    """Every evaluated training run in the MLflow store."""
+    from mlflow.tracking import MlflowClient
+
+    from mdd import tracking
+
+    client = MlflowClient(tracking_uri=store) if store else tracking.client()
+    try:
+        experiments = client.search_experiments()
+    except Exception as exc:  # an unreachable or corrupt store
+        raise MddError(f"cannot read the MLflow store {store or tracking.client().tracking_uri}: {exc}") from None
+    ids = [e.experiment_id for e in experiments]
+    if not ids:
+        return []
+    out = []
+    for run in client.search_runs(ids, filter_string="metrics.`eval/normalized_mean` > -1e30", max_results=50_000):
+        tags, metrics = run.data.tags, run.data.metrics
+        if "mdd.task" not in tags:
+            continue
+        history = client.get_metric_history(run.info.run_id, "eval/normalized_mean")
+        steps = max((h.step for h in history if h.value == metrics["eval/normalized_mean"]), default=0)
+        planned = int(float(run.data.params.get("train.steps", steps)))
+        if steps < planned:  # evaluated part-way (a pruned sweep trial's rung): not a finished run
+            continue
+        out.append(Measurement(
+            run.info.run_id, tags["mdd.task"], tags.get("mdd.schedule", "?"), tags.get("mdd.profile", "?"),
+            _data_label(tags.get("mdd.dataset_generator", "user")), steps,
+            metrics["eval/normalized_mean"], metrics.get("eval/normalized_se", 0.0),
+            int(metrics.get("eval/episodes", 0))))
+    return out
+
+
+def _data_label(generator: str) -> str:
+    return "generated" if generator.startswith("mdd.") else f"user ({generator})"
+
+
+def pool(ms: list[Measurement]) -> Cell | None:
+    if not ms:
+        return None
+    n = sum(max(m.episodes, 1) for m in ms)
+    mean = sum(m.mean * max(m.episodes, 1) for m in ms) / n
+    se = math.sqrt(sum((m.se * max(m.episodes, 1)) ** 2 for m in ms)) / n
+    return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms])
+
+
+def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: str) -> Row:
+    cells = {c: pool([m for m in ms if m.task == c]) for c in columns if not c.endswith(" avg")}
+    return Row(method, "measured", cells, note)
+
+
+def _groups(ms: list[Measurement]) -> dict[tuple[str, str, int], list[Measurement]]:
+    """Runs comparable enough to share a row: same profile, data kind and training length."""
+    out: dict[tuple[str, str, int], list[Measurement]] = {}
+    for m in ms:
+        out.setdefault((m.profile, m.data, m.steps), []).append(m)
+    return out
+
+
+def _note(key: tuple[str, str, int]) -> str:
+    profile, data, steps = key
+    return f"{data} data, {profile} profile, {steps} steps"
+
+
+def _domain_of(task: str) -> str | None:
+    try:
+        return get_task(task).domain
+    except MddError:
+        return None
+
+
+def best_schedule(ms: list[Measurement], domain: str) -> str | None:
+    """The schedule with the highest average over the domain's tasks (among those measured on all)."""
+    names = [t.name for t in domain_tasks(domain)]
+    scores = {}
+    for sched in {m.schedule for m in ms}:
+        cells = [pool([m for m in ms if m.schedule == sched and m.task == t]) for t in names]
+        if all(cells):
+            scores[sched] = sum(c.mean for c in cells) / len(cells)
+    return max(scores, key=scores.get) if scores else None
+
+
+def _task_info(domain: str):
+    tasks = domain_tasks(domain)
+    return str(tasks[0].dv_schedule), tasks[0].paper_schedule, tasks[0].horizon
+
+
+def measured_rows_table1(ms: list[Measurement], columns: list[str]) -> list[Row]:
+    rows = []
+    for key, group in sorted(_groups(ms).items()):
+        note = _note(key)
+        by_label: dict[str, list[Measurement]] = {"DV": [], "MDD": []}
+        best_labels = []
+        for domain in DOMAINS:
+            try:
+                dv, paper, _ = _task_info(domain)
+            except MddError:
+                continue
+            dom = [m for m in group if _domain_of(m.task) == domain]
+            by_label["DV"] += [m for m in dom if m.schedule == dv]
+            best = best_schedule([m for m in dom if m.schedule != dv], domain)
+            mdd_schedule = paper or best
+            by_label["MDD"] += [m for m in dom if m.schedule == mdd_schedule]
+            if best:
+                best_labels.append(f"{domain} {best}")
+                by_label.setdefault("best", []).extend(m for m in dom if m.schedule == best)
+        rows.append(_measured_row("DV", by_label["DV"], columns, note))
+        rows.append(_measured_row("MDD", by_label["MDD"], columns,
+                                  note + "; paper's schedule where it gives one, else the best measured"))
+        if by_label.get("best"):
+            rows.append(_measured_row("best schedule", by_label["best"], columns,
+                                      note + "; " + ", ".join(best_labels)))
+    return rows
+
+
+def build_table1(ms: list[Measurement]) -> Table:
+    columns = _columns(DOMAINS)
+    table = Table("Table 1: normalized scores (mean ± s.e.)", columns,
+                  published_table1() + measured_rows_table1(ms, columns))
+    table.averages()
+    return table
+
+
+def build_table2(ms: list[Measurement]) -> dict[str, Table]:
+    tables = {}
+    published = published_table2()
+    for domain, jumps in ABLATIONS.items():
+        columns = _columns([domain])
+        rows = list(published.get(domain, []))
+        try:
+            dv, paper, horizon = _task_info(domain)
+        except MddError:
+            continue
+        dom = [m for m in ms if _domain_of(m.task) == domain]
+        for key, group in sorted(_groups(dom).items()):
+            note = _note(key)
+            for j in (*jumps, Schedule.parse(dv).jumps[0]):
+                sched = str(Schedule.uniform(j, horizon))
+                rows.append(_measured_row(f"DV-{j}", [m for m in group if m.schedule == sched], columns, note))
+            mdd_schedule = paper or best_schedule([m for m in group if m.schedule != dv], domain)
+            rows.append(_measured_row("MDD", [m for m in group if m.schedule == mdd_schedule], columns,
+                                      f"{note}; {mdd_schedule or 'no schedule measured'}"))
+        table = Table(f"Table 2 ({domain}): uniform jumps DV-J against MDD", columns, rows)
+        table.averages()
+        tables[domain] = table
+    return tables
+
+
+def missing_ablations(ms: list[Measurement], domain: str, profile: str) -> list[tuple[str, str]]:
+    """(task, schedule) pairs Table 2 still lacks for one domain and profile."""
+    if domain not in ABLATIONS:
+        raise MddError(f"Table 2 has no ablations for {domain!r}: choose one of {', '.join(ABLATIONS)}")
+    tasks = domain_tasks(domain)
+    dv, paper, horizon = _task_info(domain)
+    wanted = [str(Schedule.uniform(j, horizon)) for j in ABLATIONS[domain]] + [dv] + ([paper] if paper else [])
+    have = {(m.task, m.schedule) for m in ms if m.profile == profile}
+    return [(t.name, s) for s in wanted for t in tasks if (t.name, s) not in have]
+
+
+# -- rendering -------------------------------------------------------------------------------
+def _best_per_column(table: Table) -> dict[str, float]:
+    best = {}
+    for c in table.columns:
+        vals = [r.cells[c].mean for r in table.rows if r.cells.get(c)]
+        if vals:
+            best[c] = max(vals)
+    return best
+
+
+def to_markdown(table: Table) -> str:
+    head = ["method", "source", *table.columns, "data / note"]
+    lines = [f"**{table.title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in table.rows:
+        cells = [r.cells[c].text() if r.cells.get(c) else MISSING for c in table.columns]
+        lines.append("| " + " | ".join([r.method, r.source, *cells, r.note]) + " |")
+    if any(r.source == "reported" for r in table.rows):
+        lines += ["", f"Reported rows: {CITATION}."]
+    return "\n".join(lines) + "\n"
+
+
+def _tex(s: str) -> str:
+    return s.replace("_", r"\_").replace("%", r"\%").replace("&", r"\&").replace("±", r"$\pm$")
+
+
+def to_latex(table: Table) -> str:
+    """booktabs layout: bold best per column, shaded average columns."""
+    best = _best_per_column(table)
+    spec = "ll" + "".join("c" for _ in table.columns)
+    head = " & ".join(["Method", "Source", *[_tex(c) for c in table.columns]])
+    lines = [r"% requires \usepackage{booktabs} and \usepackage[table]{xcolor}",
+             rf"\begin{{tabular}}{{{spec}}}", r"\toprule", head + r" \\", r"\midrule"]
+    for r in table.rows:
+        cells = []
+        for c in table.columns:
+            cell = r.cells.get(c)
+            text = _tex(cell.text()) if cell else "--"
+            if cell and best.get(c) is not None and abs(cell.mean - best[c]) < 1e-9:
+                text = rf"\textbf{{{text}}}"
+            if c.endswith(" avg"):
+                text = rf"\cellcolor{{gray!15}}{text}"
+            cells.append(text)
+        lines.append(" & ".join([_tex(r.method), r.source, *cells]) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(table: Table, path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "source", "note", *[h for c in table.columns for h in (c, f"{c} se", f"{c} episodes",
+                                                                                    f"{c} seeds", f"{c} run_ids")]])
+        for r in table.rows:
+            vals = []
+            for c in table.columns:
+                cell = r.cells.get(c)
+                vals += ([cell.mean, "" if cell.se is None else cell.se, cell.episodes or "", cell.seeds or "",
+                          " ".join(cell.run_ids)] if cell else ["", "", "", "", ""])
+            w.writerow([r.method, r.source, r.note, *vals])

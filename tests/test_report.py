@@ -1,0 +1,161 @@
+import csv
+import json
+from importlib import resources
+
+import pytest
+
+from mdd import tracking
+from mdd.cli import report_main
+from mdd.report import tables
+from mdd.report.build import build
+
+from test_cli import one_line_error
+
+
+def _log_run(tmp_path, task, schedule, mean, se, episodes, steps=100, profile="cpu", generator="mdd.tasks.x"):
+    """A training run as mdd-train + mdd-eval leave it in the store."""
+    with tracking.run(f"mdd/{task}", params={"train.steps": steps},
+                      tags={"mdd.task": task, "mdd.schedule": schedule, "mdd.profile": profile,
+                            "mdd.dataset_generator": generator}) as run:
+        pass
+    scores = [mean] * episodes
+    path = tmp_path / f"{run.run_id}" / "eval.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"normalized": scores}))
+    tracking.log_to_run(run.run_id, {"eval/normalized_mean": mean, "eval/normalized_se": se,
+                                     "eval/episodes": episodes}, step=steps, artifacts=[str(path)])
+    return run.run_id
+
+
+@pytest.fixture()
+def store(tmp_path, monkeypatch):
+    uri = f"sqlite:///{tmp_path / 'fixture.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    ids = {
+        "umaze-dv": _log_run(tmp_path, "maze2d-umaze", "15x31", 90.0, 2.9, 20),
+        "medium-dv": _log_run(tmp_path, "maze2d-medium", "15x31", 70.0, 5.0, 10),
+        "medium-dv-2": _log_run(tmp_path, "maze2d-medium", "15x31", 80.0, 5.0, 30),
+        "umaze-17": _log_run(tmp_path, "maze2d-umaze", "17x31", 85.5, 3.0, 20),
+        "kp-mdd": _log_run(tmp_path, "kitchen-partial", "4x10,6x21", 50.0, 10.0, 4),
+        "partial-step": _log_run(tmp_path, "maze2d-large", "15x31", 99.0, 1.0, 5, steps=50),
+    }
+    # a pruned trial's task run: evaluated at step 50 of 100, must not count
+    with tracking.run("mdd/maze2d-large", params={"train.steps": 100},
+                      tags={"mdd.task": "maze2d-large", "mdd.schedule": "15x31", "mdd.profile": "cpu",
+                            "mdd.dataset_generator": "mdd.tasks.x"}) as run:
+        pass
+    tracking.log_to_run(run.run_id, {"eval/normalized_mean": 1.0, "eval/episodes": 5}, step=50)
+    return uri, ids
+
+
+def _row(table, method, source="measured", note_has=""):
+    rows = [r for r in table.rows if r.method == method and r.source == source and note_has in r.note]
+    assert len(rows) == 1, [(r.method, r.note) for r in table.rows]
+    return rows[0]
+
+
+def test_published_rows_reproduce_the_paper():
+    t1 = tables.build_table1([])
+    with resources.files("mdd.report").joinpath("data", "table1.csv").open() as f:
+        paper = list(csv.DictReader(f))
+    assert [r.method for r in t1.rows if r.source == "reported"] == [p["method"] for p in paper]
+    for rec in paper:
+        row = _row(t1, rec["method"], "reported")
+        for key, value in rec.items():
+            if key in ("method", "source"):
+                continue
+            cell = row.cells[tables._column(key)]
+            assert (cell is None) == (value.strip() == "")
+            if cell:
+                assert cell.text() == value.strip()
+    t2 = tables.build_table2([])
+    assert _row(t2["kitchen"], "DV-6", "reported").cells["kitchen-mixed"].text() == "74.65"
+    assert _row(t2["maze2d"], "MDD", "reported").cells["maze2d-umaze"].text() == "138.2"  # Table 2's, not Table 1's
+
+
+def test_measured_cells_reproduce_the_store(store):
+    uri, ids = store
+    ms = tables.measured_runs(uri)
+    assert {m.run_id for m in ms} == set(ids.values())
+    t1 = tables.build_table1(ms)
+    dv = _row(t1, "DV", note_has="100 steps")
+    umaze = dv.cells["maze2d-umaze"]
+    assert (umaze.mean, umaze.se, umaze.episodes, umaze.seeds) == (90.0, pytest.approx(2.9), 20, 1)
+    assert umaze.run_ids == [ids["umaze-dv"]]
+    medium = dv.cells["maze2d-medium"]  # two seeds pooled, weighted by episodes
+    assert medium.mean == pytest.approx((70 * 10 + 80 * 30) / 40) and medium.seeds == 2 and medium.episodes == 40
+    assert medium.se == pytest.approx(((5 * 10) ** 2 + (5 * 30) ** 2) ** 0.5 / 40)
+    # missing cells stay missing: no large run finished 100 steps, so no average either
+    assert dv.cells["maze2d-large"] is None and dv.cells["maze2d avg"] is None
+    assert dv.cells["kitchen-partial"] is None
+    md = tables.to_markdown(t1)
+    assert "90.0 ± 2.9 (n=20, 1 seed)" in md and tables.MISSING in md
+    # the paper's schedule is Kitchen's MDD row
+    assert _row(t1, "MDD", note_has="100 steps").cells["kitchen-partial"].mean == 50.0
+    # the 50-step run is its own row, never pooled with the 100-step runs
+    assert _row(t1, "DV", note_has="50 steps").cells["maze2d-large"].mean == 99.0
+    t2 = tables.build_table2(ms)["maze2d"]
+    assert _row(t2, "DV-17", note_has="100 steps").cells["maze2d-umaze"].mean == 85.5
+    assert _row(t2, "DV-25", note_has="100 steps").cells["maze2d-umaze"] is None
+
+
+def test_latex_bolds_the_best_and_shades_averages():
+    tex = tables.to_latex(tables.build_table1([]))
+    assert r"\toprule" in tex and r"\bottomrule" in tex
+    assert r"\textbf{99.7}" in tex  # MDD's kitchen-partial, best of its column
+    assert r"\cellcolor{gray!15}" in tex
+
+
+def test_report_command_writes_tables_and_figures(store, tmp_path, capsys):
+    out = tmp_path / "reports"
+    assert report_main(["tables", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "**Table 1" in printed and "90.0 ± 2.9" in printed
+    names = {p.name for p in out.iterdir()}
+    for stem in ("table1", "table2-kitchen", "table2-maze2d"):
+        assert {f"{stem}.md", f"{stem}.tex", f"{stem}.csv"} <= names
+    assert {"schedules-maze2d.png", "schedules-maze2d.pdf", "sources.json"} <= names
+    assert {"scores-maze2d.png", "scores-maze2d.pdf", "scores-kitchen.png"} <= names  # from the eval.json artifacts
+    assert not [n for n in names if n.startswith(".partial")]
+    sources = json.loads((out / "sources.json").read_text())
+    assert store[1]["umaze-dv"] in sources["runs"]
+    rows = list(csv.DictReader(open(out / "table1.csv")))
+    dv = next(r for r in rows if r["method"] == "DV" and "100 steps" in r["note"])
+    assert float(dv["maze2d-umaze"]) == 90.0 and dv["maze2d-umaze run_ids"] == store[1]["umaze-dv"]
+
+
+def test_score_figure_with_bootstrap_intervals(tmp_path):
+    from mdd.report.figures import score_intervals
+
+    paths = score_intervals({"DV": {"a": [1.0, 2.0, 3.0], "b": [2.0, 2.0, 4.0]},
+                             "MDD": {"a": [3.0, 3.0, 3.0], "b": [1.0, 5.0]}}, tmp_path / "s", "test", reps=50)
+    assert [p.suffix for p in paths] == [".png", ".pdf"] and all(p.stat().st_size > 0 for p in paths)
+
+
+def test_sweep_figures_from_an_optuna_study(tmp_path):
+    import optuna
+
+    from mdd.report.figures import sweep_figures
+
+    study = optuna.create_study(direction="maximize", sampler=optuna.samplers.RandomSampler(seed=0))
+    study.optimize(lambda t: t.suggest_float("x", 0, 1) + t.suggest_int("k", 1, 5), n_trials=6)
+    names = {p.name for p in sweep_figures(study, tmp_path / "sweep")}
+    assert {"sweep-history.png", "sweep-importances.pdf"} <= names
+
+
+def test_bad_input_is_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'absent.db'}")
+    assert "no MLflow store" in one_line_error(capsys, report_main(["tables", "--out", str(tmp_path / "r")]))
+    assert not (tmp_path / "r").exists()
+    empty = tmp_path / "empty.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{empty}")
+    tracking.experiment_id("nothing-here")
+    assert "holds no evaluated runs" in one_line_error(capsys, report_main(["tables", "--out", str(tmp_path / "r")]))
+    assert "unknown domain 'maze3d'" in one_line_error(capsys, report_main(["ablations", "--domain", "maze3d"]))
+
+
+def test_ablations_dry_run_lists_what_table2_lacks(store, capsys):
+    assert report_main(["ablations", "--domain", "maze2d", "--profile", "cpu", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "missing: maze2d-umaze 25x31 (cpu)" in out and "missing: maze2d-large 17x31 (cpu)" in out
+    assert "missing: maze2d-umaze 17x31" not in out and "missing: maze2d-umaze 15x31" not in out
