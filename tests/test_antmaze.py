@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+
+from mdd.tasks import domain_tasks, get_task
+from mdd.tasks.antmaze import GOAL_RADIUS, PLAY_CELLS, observation
+from mdd.tasks.antmaze import controller as ctl
+
+
+def test_registry_has_the_four_tasks_with_dv_settings():
+    tasks = domain_tasks("antmaze")
+    assert [t.name for t in tasks] == ["antmaze-large-diverse", "antmaze-large-play",
+                                       "antmaze-medium-diverse", "antmaze-medium-play"]
+    for t in tasks:
+        assert t.obs_dim == 29 and t.act_dim == 8 and t.episode_steps == 1000
+        assert str(t.dv_schedule) == "25x39" and t.dv_schedule.span == 975
+        assert t.overrides_for("paper") == {"planner.depth": 8}
+        assert t.reference_scores().normalize(1.0) == pytest.approx(100.0)
+
+
+@pytest.mark.parametrize("name", ["antmaze-medium-play", "antmaze-large-diverse"])
+def test_grid_matches_the_env_and_play_cells_are_open(name):
+    task = get_task(name)
+    env = task.make_env()
+    maze = env.unwrapped.maze
+    grid = task.grid
+    for cell in grid.open_cells:
+        np.testing.assert_allclose(grid.cell_to_xy(cell), maze.cell_rowcol_to_xy(np.array(cell)))
+    assert set(PLAY_CELLS[task.maze]) <= set(grid.open_cells)
+    assert task.goal_cell in grid.open_cells
+    env.reset(seed=0)
+    obs = observation(env)
+    assert obs.shape == (29,)
+    data = env.unwrapped.ant_env.data
+    np.testing.assert_allclose(obs[:2], data.qpos[:2], rtol=1e-6)
+    env.close()
+
+
+def test_evaluation_counts_success_only_at_the_goal():
+    task = get_task("antmaze-medium-diverse")
+    assert (task.run_episodes(lambda o: np.zeros((len(o), 8)), 2, num_envs=2, progress=False) == 0).all()
+
+
+def test_waypoint_env_rewards_progress_and_arrival():
+    env = ctl.WaypointAnt(episode_steps=5)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (29,)
+    d0 = env.dist
+    assert ctl.WAYPOINT_RANGE[0] <= d0 <= ctl.WAYPOINT_RANGE[1]
+    np.testing.assert_allclose(obs[27:], env.waypoint - env._xy(), rtol=1e-5)
+    _, r, _, _, _ = env.step(np.zeros(8))
+    assert r == pytest.approx(10.0 * (d0 - env.dist))
+    for _ in range(4):
+        *_, trunc, _ = env.step(np.zeros(8))
+    assert trunc
+
+
+def test_committed_controller_loads_and_acts():
+    c = ctl.Controller()
+    assert c.meta["seed"] == ctl.SEED and c.meta["steps"] > 0
+    act = c(np.zeros((3, 27)), np.zeros((3, 2)), np.ones((3, 2)))
+    assert act.shape == (3, 8) and np.abs(act).max() <= 1.0
+
+
+def test_generated_dataset_follows_the_format():
+    task = get_task("antmaze-medium-play")
+    ds = task.generate_dataset(1200, seed=0, progress=False)
+    assert ds.observations.shape == (1200, 29) and ds.actions.shape == (1200, 8)
+    assert ds.timeouts[999] and ds.timeouts[-1] and ds.timeouts.sum() == 2
+    goal = task.grid.cell_to_xy(task.goal_cell)
+    reached = np.linalg.norm(ds.observations[1:, :2] - goal, axis=1) <= GOAL_RADIUS
+    inside = ~ds.timeouts[:-1]  # the next row starts a new episode after a timeout
+    np.testing.assert_array_equal(ds.rewards[:-1][inside].astype(bool), reached[inside])
+    assert ds.meta["style"] == "play" and ds.meta["env_id"] == "AntMaze_Medium-v4"
