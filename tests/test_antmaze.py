@@ -48,7 +48,7 @@ def test_waypoint_env_rewards_progress_and_arrival():
     assert ctl.WAYPOINT_RANGE[0] <= d0 <= ctl.WAYPOINT_RANGE[1]
     np.testing.assert_allclose(obs[27:], env.waypoint - env._xy(), rtol=1e-5)
     _, r, _, _, _ = env.step(np.zeros(8))
-    assert r == pytest.approx(10.0 * (d0 - env.dist))
+    assert r == pytest.approx(10.0 * (d0 - env.dist) + ctl.ALIVE_BONUS)
     for _ in range(4):
         *_, trunc, _ = env.step(np.zeros(8))
     assert trunc

@@ -3,11 +3,11 @@
 D4RL drove its AntMaze ant with a SAC policy that walks toward a nearby waypoint. This module
 trains the same kind of policy with stable-baselines3 on the open AntMaze arena (same ant
 model and physics as the mazes): every episode chases a sequence of waypoints 2-4 units away,
-the reward is the progress toward the current one plus a bonus on arrival, and a fall ends the
-episode. SAC rather than PPO because it is far more sample-efficient on Ant, which matters on
-2 CPU cores where environment samples are cheap but minutes are not.
+the reward is the progress toward the current one, a bonus for staying upright and one on
+arrival, and a fall ends the episode. SAC rather than PPO because it is far more
+sample-efficient on Ant, which matters on 2 CPU cores where minutes are dear.
 
-    python -m mdd.tasks.antmaze.controller train --steps 600000 --out runs/ant-controller [--resume]
+    python -m mdd.tasks.antmaze.controller train --steps 800000 --out runs/ant-controller [--resume]
     python -m mdd.tasks.antmaze.controller export runs/ant-controller     # -> controller.pt here
     python -m mdd.tasks.antmaze.controller evaluate [--episodes 100]
 
@@ -34,6 +34,7 @@ ARRIVAL_RADIUS = 0.5  # D4RL AntMaze's success radius
 WAYPOINT_RANGE = (2.0, 4.0)
 ARENA = (9.0, 5.0)  # |x|, |y| inside the open arena's walls, with a margin
 FALLEN_Z = 0.3  # torso height below which the ant has fallen or flipped
+ALIVE_BONUS = 0.5
 TRAIN_EPISODE_STEPS = 500
 EVAL_BUDGET = 250  # steps to reach one waypoint when the controller is evaluated
 SEED = 0
@@ -90,7 +91,9 @@ class WaypointAnt(gym.Env):
         obs, _, _, _, _ = self.env.step(action)
         self.t += 1
         dist = float(np.linalg.norm(self.waypoint - self._xy()))
-        reward = 10.0 * (self.dist - dist) - 0.05 * float(np.square(action).sum())
+        # Progress toward the waypoint, a bonus for staying upright (without it, ending the episode
+        # by falling beats paying control costs early in training), a small control cost.
+        reward = 10.0 * (self.dist - dist) + ALIVE_BONUS - 0.05 * float(np.square(action).sum())
         self.dist = dist
         arrived = dist < ARRIVAL_RADIUS
         if arrived:
@@ -242,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mdd.tasks.antmaze.controller")
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train")
-    t.add_argument("--steps", type=int, default=600_000)
+    t.add_argument("--steps", type=int, default=800_000)
     t.add_argument("--out", type=Path, default=Path("runs/ant-controller"))
     t.add_argument("--resume", action="store_true")
     t.add_argument("--envs", type=int, default=4)
