@@ -11,6 +11,7 @@ import contextlib
 import logging
 import os
 import time
+from pathlib import Path
 from typing import Any, Iterator
 
 from mdd.paths import default_tracking_uri
@@ -30,13 +31,23 @@ def client():
     return MlflowClient(tracking_uri=uri)
 
 
+def _artifact_location(uri: str, experiment: str) -> str | None:
+    """Artifacts of a local SQLite store live beside its file, not in whatever folder MLflow ran
+    from (its default, ./mlruns, scatters them across working directories)."""
+    if not uri.startswith("sqlite:///"):
+        return None  # a server or file store chooses its own
+    root = Path(uri[len("sqlite:///"):]).resolve().parent / "mlartifacts"
+    slug = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in experiment)
+    return (root / slug).as_uri()
+
+
 def experiment_id(name: str) -> str:
     c = client()
     exp = c.get_experiment_by_name(name)
     if exp is not None:
         return exp.experiment_id
     try:
-        return c.create_experiment(name)
+        return c.create_experiment(name, artifact_location=_artifact_location(c.tracking_uri, name))
     except Exception:  # another worker created it first
         return c.get_experiment_by_name(name).experiment_id
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from conftest import make_dataset
-from mdd.data.windows import ValueSpec, WindowDataset, monte_carlo_values, path_bounds
+from mdd.data.windows import MIN_STATE_STD, ValueSpec, WindowDataset, monte_carlo_values, path_bounds
 from mdd.errors import DatasetError
 from mdd.schedule import Schedule
 
@@ -89,7 +89,7 @@ def test_inverse_dynamics_pairs_rebase_xy_on_current_state():
     ds = goal_dataset()  # observations[i] = (i, 2i)
     w = WindowDataset(ds, Schedule.parse("2x2"), GOAL, rebase_dims=(0,))
     cond, actions = w.inverse_dynamics_batch(torch.tensor([2, 5]))
-    mean, std = ds.observations.mean(0), ds.observations.std(0) + 1e-6
+    mean, std = ds.observations.mean(0), np.maximum(ds.observations.std(0), MIN_STATE_STD)
     # start 2: next = min(2 + K_1, last of its path = 3) = 3; start 5: next = 7.
     for row, (t, nxt) in enumerate([(2, 3), (5, 7)]):
         expected = [0.0, (2 * t - mean[1]) / std[1], (nxt - t) / std[0], (2 * nxt - mean[1]) / std[1]]
@@ -105,3 +105,12 @@ def test_sampling_is_vectorized_and_seeded():
     plans, values = w.planner_batch(a)
     assert plans.shape == (64, 3, 2) and values.shape == (64,)
     np.testing.assert_allclose(w.denormalize(plans).numpy(), w.windows(a).numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_near_constant_dims_are_not_blown_up():
+    ds = make_dataset(n=50, obs_dim=2)
+    ds.observations[:, 1] = 3.0 + 1e-7 * np.arange(50)  # an object no demonstration touches
+    w = WindowDataset(ds, Schedule.parse("1,1"), ValueSpec(mode="episode", max_path_length=10))
+    assert float(w.state_std[1]) == pytest.approx(MIN_STATE_STD)
+    nudged = torch.tensor([[0.0, 3.001]])
+    assert abs(float(w.normalize(nudged)[0, 1])) < 1.0  # a 1 mm nudge stays in distribution

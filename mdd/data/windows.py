@@ -18,6 +18,12 @@ from mdd.errors import DatasetError
 from mdd.schedule import Schedule
 
 
+# A state dim that barely varies in the data (an object no demo touches, holding only sensor
+# noise) would otherwise be divided by ~1e-6: the slightest nudge at evaluation time becomes a
+# huge, out-of-distribution input. Dims that vary less than this are scaled as if they did.
+MIN_STATE_STD = 1e-2
+
+
 @dataclass
 class Normalizer:
     """State standardization and the value range the critic's targets were scaled from."""
@@ -127,7 +133,7 @@ class WindowDataset:
 
         obs = ds.observations.astype(np.float32)
         self.state_mean = obs.mean(0)
-        self.state_std = obs.std(0) + 1e-6
+        self.state_std = np.maximum(obs.std(0), MIN_STATE_STD)
         self.device = torch.device(device)
         t = lambda a, dt=torch.float32: torch.as_tensor(a, dtype=dt, device=self.device)
         self.obs = t(obs)
