@@ -159,3 +159,12 @@ def test_ablations_dry_run_lists_what_table2_lacks(store, capsys):
     out = capsys.readouterr().out
     assert "missing: maze2d-umaze 25x31 (cpu)" in out and "missing: maze2d-large 17x31 (cpu)" in out
     assert "missing: maze2d-umaze 17x31" not in out and "missing: maze2d-umaze 15x31" not in out
+
+
+def test_artifacts_live_beside_the_local_store(store, tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    uri, ids = store
+    run = MlflowClient(uri).get_run(ids["umaze-dv"])
+    assert run.info.artifact_uri.startswith((tmp_path / "mlartifacts").as_uri())
+    assert list((tmp_path / "mlartifacts").rglob("eval.json"))
