@@ -202,13 +202,13 @@ def _domain_of(task: str) -> str | None:
 
 
 def best_schedule(ms: list[Measurement], domain: str) -> str | None:
-    """The schedule with the highest average over the domain's tasks (among those measured on all)."""
+    """The schedule measured on the most of the domain's tasks, the highest average among those."""
     names = [t.name for t in domain_tasks(domain)]
     scores = {}
     for sched in {m.schedule for m in ms}:
-        cells = [pool([m for m in ms if m.schedule == sched and m.task == t]) for t in names]
-        if all(cells):
-            scores[sched] = sum(c.mean for c in cells) / len(cells)
+        cells = [c for c in (pool([m for m in ms if m.schedule == sched and m.task == t]) for t in names) if c]
+        if cells:
+            scores[sched] = (len(cells), sum(c.mean for c in cells) / len(cells))
     return max(scores, key=scores.get) if scores else None
 
 
@@ -222,7 +222,7 @@ def measured_rows_table1(ms: list[Measurement], columns: list[str]) -> list[Row]
     for key, group in sorted(_groups(ms).items()):
         note = _note(key)
         by_label: dict[str, list[Measurement]] = {"DV": [], "MDD": []}
-        best_labels = []
+        best_labels, mdd_labels = [], []
         for domain in DOMAINS:
             try:
                 dv, paper, _ = _task_info(domain)
@@ -233,12 +233,14 @@ def measured_rows_table1(ms: list[Measurement], columns: list[str]) -> list[Row]
             best = best_schedule([m for m in dom if m.schedule != dv], domain)
             mdd_schedule = paper or best
             by_label["MDD"] += [m for m in dom if m.schedule == mdd_schedule]
+            if mdd_schedule and any(m.schedule == mdd_schedule for m in dom):
+                mdd_labels.append(f"{domain} {mdd_schedule} ({'paper' if paper else 'best measured'})")
             if best:
                 best_labels.append(f"{domain} {best}")
                 by_label.setdefault("best", []).extend(m for m in dom if m.schedule == best)
         rows.append(_measured_row("DV", by_label["DV"], columns, note))
         rows.append(_measured_row("MDD", by_label["MDD"], columns,
-                                  note + "; paper's schedule where it gives one, else the best measured"))
+                                  note + "; " + (", ".join(mdd_labels) or "no MDD schedule measured")))
         if by_label.get("best"):
             rows.append(_measured_row("best schedule", by_label["best"], columns,
                                       note + "; " + ", ".join(best_labels)))
