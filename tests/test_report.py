@@ -168,3 +168,16 @@ def test_artifacts_live_beside_the_local_store(store, tmp_path):
     run = MlflowClient(uri).get_run(ids["umaze-dv"])
     assert run.info.artifact_uri.startswith((tmp_path / "mlartifacts").as_uri())
     assert list((tmp_path / "mlartifacts").rglob("eval.json"))
+
+
+def test_ablations_runs_what_is_missing_then_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'abl.db'}")
+    args = ["ablations", "--domain", "kitchen", "--profile", "smoke", "--episodes", "1", "--out", str(tmp_path / "runs")]
+    assert report_main(args) == 0
+    out = capsys.readouterr().out
+    for schedule in ("5x31", "6x31", "4x31", "4x10,6x21"):
+        assert f"kitchen-partial {schedule}: normalized" in out and f"kitchen-mixed {schedule}: normalized" in out
+    assert report_main(args) == 0
+    assert "Table 2 has every run" in capsys.readouterr().out
+    t2 = tables.build_table2(tables.measured_runs(f"sqlite:///{tmp_path / 'abl.db'}"))["kitchen"]
+    assert _row(t2, "DV-5", note_has="smoke").cells["kitchen avg"] is not None
