@@ -46,12 +46,23 @@ def test_waypoint_env_rewards_progress_and_arrival():
     assert obs.shape == (29,)
     d0 = env.dist
     assert ctl.WAYPOINT_RANGE[0] <= d0 <= ctl.WAYPOINT_RANGE[1]
-    np.testing.assert_allclose(obs[27:], env.waypoint - env._xy(), rtol=1e-5)
+    # the waypoint vector is in the torso's frame: same length, turned by the heading
+    np.testing.assert_allclose(np.linalg.norm(obs[27:]), np.linalg.norm(env.waypoint - env._xy()), rtol=1e-5)
+    yaw = ctl.heading(env.proprio)
+    turned = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]) @ obs[27:]
+    np.testing.assert_allclose(turned, env.waypoint - env._xy(), rtol=1e-4, atol=1e-5)
     _, r, _, _, _ = env.step(np.zeros(8))
     assert r == pytest.approx(10.0 * (d0 - env.dist) + ctl.ALIVE_BONUS)
     for _ in range(4):
         *_, trunc, _ = env.step(np.zeros(8))
     assert trunc
+
+
+def test_heading_reads_the_torso_quaternion():
+    proprio = np.zeros((2, 27))
+    proprio[0, 1] = 1.0  # identity
+    proprio[1, 1], proprio[1, 4] = np.cos(0.4), np.sin(0.4)  # yaw 0.8 about z
+    np.testing.assert_allclose(ctl.heading(proprio), [0.0, 0.8], atol=1e-12)
 
 
 def test_committed_controller_loads_and_acts():

@@ -41,9 +41,20 @@ SEED = 0
 HIDDEN = (256, 256)
 
 
+def heading(proprio: np.ndarray) -> np.ndarray:
+    """The torso's yaw from its quaternion (proprio[..., 1:5] = w, x, y, z)."""
+    w, x, y, z = (proprio[..., k] for k in range(1, 5))
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
 def controller_obs(proprio: np.ndarray, xy: np.ndarray, waypoint: np.ndarray) -> np.ndarray:
-    """What the controller sees: the 27 proprioceptive values and the vector to its waypoint."""
-    return np.concatenate([proprio, waypoint - xy], axis=-1).astype(np.float32)
+    """What the controller sees: the 27 proprioceptive values and the vector to its waypoint in
+    the torso's frame (turned by the heading: the policy need not learn the rotation itself)."""
+    yaw = heading(proprio)
+    d = waypoint - xy
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    return np.concatenate([proprio, local], axis=-1).astype(np.float32)
 
 
 class WaypointAnt(gym.Env):
