@@ -85,7 +85,8 @@ def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path,
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(labels)), labels)
     axes[0].invert_yaxis()
-    fig.suptitle(f"{title} (95% stratified-bootstrap CIs, {reps} resamples)")
+    fig.suptitle(f"{title}: 95% stratified-bootstrap CIs ({reps} resamples)", y=1.0 + 0.25 / (1 + len(labels)))
+    fig.tight_layout()
     return _save(fig, path)
 
 
