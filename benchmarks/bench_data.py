@@ -13,15 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 
 import numpy as np
-
-
-def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+from bench_core import cpu_name  # same folder: the machine named the same way
 
 
 def kitchen(episodes: int) -> dict:
@@ -83,7 +78,7 @@ def main() -> None:
     args = p.parse_args()
     result = {"kitchen": lambda: kitchen(args.episodes), "antmaze": lambda: antmaze(args.episodes),
               "generate": lambda: generate(args.task, args.size)}[args.what]()
-    print(json.dumps({"machine": machine(), **result}, indent=1))
+    print(json.dumps({"machine": cpu_name(), **result}, indent=1))
 
 
 if __name__ == "__main__":
