@@ -15,6 +15,23 @@ from mdd.data.windows import ValueSpec
 from mdd.paths import data_dir
 from mdd.schedule import Schedule
 
+def robotics():
+    """gymnasium_robotics with its environments registered, imported without the notice it prints
+    to stderr on import (about Adroit reward changes; no Adroit env is used here)."""
+    import contextlib
+    import io
+    import sys
+
+    import gymnasium
+
+    if "gymnasium_robotics" not in sys.modules:
+        with contextlib.redirect_stderr(io.StringIO()):
+            import gymnasium_robotics  # noqa: F401
+    module = sys.modules["gymnasium_robotics"]
+    gymnasium.register_envs(module)
+    return module
+
+
 # A policy maps a batch of observations (n, obs_dim) to actions (n, act_dim).
 Policy = Callable[[np.ndarray], np.ndarray]
 

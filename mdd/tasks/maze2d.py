@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.tasks import register
-from mdd.tasks.base import Policy, ReferenceScores, Task
+from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
 from mdd.tasks.grid import MazeGrid
 
 GOAL_RADIUS = 0.5
@@ -33,7 +33,7 @@ GENERATOR_VERSION = "1"
 
 
 def _maps():
-    import gymnasium_robotics  # noqa: F401  (registers the PointMaze envs)
+    robotics()  # registers the PointMaze envs
     from gymnasium_robotics.envs.maze import maps
 
     return {"umaze": maps.U_MAZE, "medium": maps.MEDIUM_MAZE, "large": maps.LARGE_MAZE}

@@ -15,6 +15,7 @@ Evaluation (D4RL): start at cell (1, 1), goal at D4RL's goal cell (medium (6, 6)
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -25,7 +26,7 @@ from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.errors import MddError
 from mdd.tasks import register
-from mdd.tasks.base import Policy, ReferenceScores, Task
+from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
 from mdd.tasks.grid import MazeGrid
 
 GOAL_RADIUS = 0.5
@@ -41,7 +42,7 @@ PLAY_CELLS = {
 
 
 def _maps():
-    import gymnasium_robotics  # noqa: F401  (registers the AntMaze envs)
+    robotics()  # registers the AntMaze envs
     from gymnasium_robotics.envs.maze import maps
 
     return {"medium": maps.MEDIUM_MAZE, "large": maps.LARGE_MAZE}
@@ -70,8 +71,10 @@ class AntMazeTask(Task):
 
     def make_env(self) -> gym.Env:
         _maps()
-        return gym.make(self.env_id, continuing_task=True, reset_target=False,
-                        max_episode_steps=EPISODE_STEPS + 1)
+        with warnings.catch_warnings():  # -v4 is chosen on purpose: its 27-dim observation is D4RL's
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return gym.make(self.env_id, continuing_task=True, reset_target=False,
+                            max_episode_steps=EPISODE_STEPS + 1)
 
     def _cells(self, grid: MazeGrid) -> list[tuple[int, int]]:
         if self.style == "play":

@@ -21,6 +21,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -63,11 +64,13 @@ class WaypointAnt(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, episode_steps: int = TRAIN_EPISODE_STEPS):
-        import gymnasium_robotics
+        from mdd.tasks.base import robotics
 
-        gym.register_envs(gymnasium_robotics)
-        self.env = gym.make(TRAIN_ENV, continuing_task=True, reset_target=False,
-                            max_episode_steps=episode_steps + 1).unwrapped
+        robotics()
+        with warnings.catch_warnings():  # -v4 on purpose: the mazes' D4RL-like observation
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.env = gym.make(TRAIN_ENV, continuing_task=True, reset_target=False,
+                                max_episode_steps=episode_steps + 1).unwrapped
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (29,), np.float32)
         self.action_space = self.env.action_space
         self.episode_steps = episode_steps

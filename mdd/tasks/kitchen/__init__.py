@@ -28,7 +28,7 @@ from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.errors import MddError
 from mdd.tasks import register
-from mdd.tasks.base import Policy, ReferenceScores, Task
+from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
 from mdd.tasks.kitchen.expert import SUBTASKS, ScriptedExpert
 
 ENV_ID = "FrankaKitchen-v1"
@@ -46,9 +46,7 @@ GENERATOR_VERSION = "1"
 
 
 def _register_envs() -> None:
-    import gymnasium_robotics
-
-    gym.register_envs(gymnasium_robotics)
+    robotics()
 
 
 def make_env(tasks: tuple[str, ...] = TARGETS, **kwargs) -> gym.Env:
