@@ -76,7 +76,11 @@ def test_generated_dataset_follows_the_format():
     task = get_task("antmaze-medium-play")
     ds = task.generate_dataset(1200, seed=0, progress=False)
     assert ds.observations.shape == (1200, 29) and ds.actions.shape == (1200, 8)
-    assert ds.timeouts[999] and ds.timeouts[-1] and ds.timeouts.sum() == 2
+    ends = np.flatnonzero(ds.timeouts)
+    assert ds.timeouts[-1] and (np.diff(np.concatenate([[-1], ends])) <= 1000).all()  # episodes of <= 1000 steps
+    flipped = ds.infos["fell"][ends[:-1]]
+    assert ds.infos["fell"].sum() == flipped.sum()  # a fall always ends its episode
+    assert ((np.diff(np.concatenate([[-1], ends]))[:-1] == 1000) | flipped).all()  # full length unless flipped
     goal = task.grid.cell_to_xy(task.goal_cell)
     reached = np.linalg.norm(ds.observations[1:, :2] - goal, axis=1) <= GOAL_RADIUS
     inside = ~ds.timeouts[:-1]  # the next row starts a new episode after a timeout

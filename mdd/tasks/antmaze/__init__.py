@@ -1,12 +1,15 @@
 """AntMaze medium and large, play and diverse, on gymnasium-robotics AntMaze (-v4 observations).
 
-Data (D4RL's recipe): 1000-step episodes in which the ant chases goal cells; the maze grid's
+Data (D4RL's recipe): episodes of up to 1000 steps (one ends early if the ant flips over) in
+which the ant chases goal cells; the maze grid's
 Q-iteration (shared with Maze2D) names the next cell, and the SAC goal-reaching controller
 (``controller.py``, weights committed) walks to it, with Gaussian action noise. ``diverse``
 starts and goals are random open cells; ``play`` starts and goals are hand-picked cells spread
 over the maze. Observations are D4RL's 29 values: the torso's x, y, then the env's 27
 (height, orientation, joint angles and all velocities). ``rewards`` are the evaluation goal's
-sparse reward (within 0.5 of D4RL's goal cell), so value targets describe the evaluated task.
+sparse reward (within 0.5 of D4RL's goal cell), so value targets describe the evaluated task;
+``infos/goal`` holds the goal being chased and ``infos/fell`` marks the step after which the ant
+lay flipped over.
 
 Evaluation (D4RL): start at cell (1, 1), goal at D4RL's goal cell (medium (6, 6), large
 (7, 9)), 1000 steps, success once the torso comes within 0.5 of the goal; normalized score =
@@ -28,6 +31,7 @@ from mdd.errors import MddError
 from mdd.tasks import register
 from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
 from mdd.tasks.grid import MazeGrid
+from mdd.tasks.antmaze.controller import FALLEN_Z
 
 GOAL_RADIUS = 0.5
 EPISODE_STEPS = 1000
@@ -112,6 +116,7 @@ class AntMazeTask(Task):
         rewards = np.empty(size, np.float32)
         goals = np.empty((size, 2), np.float32)
         timeouts = np.zeros(size, bool)
+        fell = np.zeros(size, bool)
 
         def new_goal(avoid):
             choices = [c for c in cells if c != avoid]
@@ -137,6 +142,9 @@ class AntMazeTask(Task):
                     goal_cell, goal_xy = new_goal(goal_cell)
                 t += 1
                 bar.update(1)
+                if obs[2] < FALLEN_Z:  # flipped over: it will not get up again, start a new episode
+                    fell[t - 1] = True
+                    break
             timeouts[t - 1] = True
         bar.close()
         env.close()
@@ -149,7 +157,7 @@ class AntMazeTask(Task):
             "observation": "x, y, then the env's 27 (D4RL's 29)",
         }
         return Dataset(observations, actions, rewards, np.zeros(size, bool), timeouts,
-                       infos={"goal": goals}, meta=meta)
+                       infos={"goal": goals, "fell": fell}, meta=meta)
 
     # -- evaluation -----------------------------------------------------------------------
     def run_episodes(self, policy: Policy, episodes: int, seed: int = 0, num_envs: int = 1,
