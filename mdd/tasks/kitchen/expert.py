@@ -26,7 +26,7 @@ MAX_TURN = 0.2  # largest orientation correction asked for in one env step (rad)
 DAMPING = 0.05
 NULLSPACE_GAIN = 0.05
 LIMIT_GAIN = 0.3
-MICROWAVE_YAW = 0.3
+MICROWAVE_YAW = 0.3  # hand turned toward the microwave: straight on, the arm hits its joint limits
 
 Vec = np.ndarray
 Target = Callable[["Scene"], Vec]
@@ -63,7 +63,6 @@ class Scene:
     def reset(self) -> None:
         self.q_home = self.data.qpos[:7].copy()
         self.home_quat = self.ee_quat()
-        self.home_pos = self.ee_pos()
 
     def site(self, name: str) -> Vec:
         return self.data.site_xpos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, name)].copy()
@@ -297,17 +296,19 @@ def _transit(first: Phase) -> list[Phase]:
         p = first.target(s)
         return np.array([p[0], min(p[1], s.ee_pos()[1], 0.3), max(p[2], CLEAR_HEIGHT)])
 
-    rise = Phase(lambda s: np.array([*s.ee_pos()[:2], CLEAR_HEIGHT + 0.05]), lambda s: s.ee_quat(), first.grip,
+    rise = Phase(lambda s: np.array([*s.ee_pos()[:2], CLEAR_HEIGHT + 0.05]), _latched_orientation(), first.grip,
                  until=lambda s: s.ee_pos()[2] > CLEAR_HEIGHT, timeout=10, latch=True)
-    rise.orient = _latched_orientation()
     return [rise, Phase(via, first.orient, first.grip, tol=0.1, timeout=10)]
 
 
 def _latched_orientation() -> Callable[[Scene], Vec]:
-    held: dict[str, Vec] = {}
+    """The hand's orientation at the first call, held from then on."""
+    held: list[Vec] = []
 
     def orient(s: Scene) -> Vec:
-        return held.setdefault("quat", s.ee_quat())
+        if not held:
+            held.append(s.ee_quat())
+        return held[0]
     return orient
 
 
