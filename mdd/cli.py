@@ -259,11 +259,11 @@ def report_main(argv: list[str] | None = None) -> int:
         return 0
 
     def ablations_body(args: argparse.Namespace) -> int:
+        from mdd import checkpoint
         from mdd.config import parse_set_args, resolve
         from mdd.evaluate import evaluate
         from mdd.report.build import store_uri
         from mdd.report.tables import measured_runs, missing_ablations
-        from mdd.schedule import Schedule
         from mdd.tasks import domain_tasks, get_task
         from mdd.train import train
 
@@ -285,10 +285,7 @@ def report_main(argv: list[str] | None = None) -> int:
             cfg = resolve(args.profile, task.overrides_for(args.profile), overrides)
             dataset, source = resolve_dataset(task, None, cfg.data.size or None)
             run_dir = args.out / name / schedule.replace(",", "_")
-            sched = task.validate_schedule(Schedule.parse(schedule))
-            from mdd import checkpoint
-
-            train(task, sched, cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),
+            train(task, task.validate_schedule(schedule), cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),
                   profile=args.profile, dataset_source=source)
             res = evaluate(run_dir, args.episodes)
             print(f"{name} {schedule}: normalized {res.normalized_mean:.1f} ± {res.normalized_se:.1f} "

@@ -19,15 +19,17 @@ from mdd.paths import default_tracking_uri
 PARENT_TAG = "mlflow.parentRunId"
 
 
-def client():
+def client(uri: str | None = None):
+    """A quiet client of ``uri``, else of the project's store (which also becomes MLflow's default)."""
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     import mlflow
     from mlflow.tracking import MlflowClient
 
     for name in ("mlflow", "alembic"):
         logging.getLogger(name).setLevel(logging.WARNING)
-    uri = default_tracking_uri()
-    mlflow.set_tracking_uri(uri)
+    if uri is None:
+        uri = default_tracking_uri()
+        mlflow.set_tracking_uri(uri)
     return MlflowClient(tracking_uri=uri)
 
 

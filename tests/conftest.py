@@ -37,3 +37,14 @@ def make_dataset(n=10, obs_dim=2, act_dim=1, rewards=None, terminals=None, timeo
         terminals=np.zeros(n, bool) if terminals is None else np.asarray(terminals, bool),
         timeouts=np.zeros(n, bool) if timeouts is None else np.asarray(timeouts, bool),
     )
+
+
+def write_hdf5(path, obs_dim, act_dim, n=10):
+    """A D4RL-keyed HDF5 file of zeros with the given dims (for malformed-dataset tests)."""
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        for k, v in dict(observations=np.zeros((n, obs_dim)), actions=np.zeros((n, act_dim)), rewards=np.zeros(n),
+                         terminals=np.zeros(n), timeouts=np.zeros(n)).items():
+            f[k] = v
+    return path

@@ -7,6 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
+from conftest import write_hdf5
 from mdd.cli import data_main, eval_main, train_main
 
 
@@ -56,10 +57,7 @@ def test_malformed_dataset(capsys, tmp_path):
         f["observations"] = np.zeros((10, 4))
     code = train_main(["maze2d-umaze", "--profile", "smoke", "--dataset", str(bad), "--out", str(tmp_path / "r")])
     assert "lacks the key(s) actions" in one_line_error(capsys, code)
-    with h5py.File(bad, "w") as f:
-        for k, v in dict(observations=np.zeros((10, 7)), actions=np.zeros((10, 2)), rewards=np.zeros(10),
-                         terminals=np.zeros(10), timeouts=np.zeros(10)).items():
-            f[k] = v
+    write_hdf5(bad, obs_dim=7, act_dim=2)
     code = train_main(["maze2d-umaze", "--profile", "smoke", "--dataset", str(bad), "--out", str(tmp_path / "r")])
     assert "observations have 7 dims but the task's env has 4" in one_line_error(capsys, code)
     assert not (tmp_path / "r").exists()

@@ -1,4 +1,3 @@
-import h5py
 import numpy as np
 import pytest
 
@@ -8,6 +7,7 @@ from mdd.errors import MddError
 from mdd.tasks import domain_tasks, get_task
 from mdd.tasks.kitchen import (COMPOSITIONS, SUBTASKS, TARGETS, demo_sequence, make_env, run_demo)
 
+from conftest import write_hdf5
 from test_cli import one_line_error
 
 
@@ -93,11 +93,7 @@ def test_cli_generates_with_episodes_and_rejects_bad_input(capsys, tmp_path):
     out = tmp_path / "kp.hdf5"
     assert data_main(["generate", "kitchen-mixed", "--episodes", "1", "--out", str(out), "--quiet"]) == 0
     assert storage.load(out).meta["demos"] == 1
-    bad = tmp_path / "bad.hdf5"
-    with h5py.File(bad, "w") as f:
-        for k, v in dict(observations=np.zeros((10, 60)), actions=np.zeros((10, 9)), rewards=np.zeros(10),
-                         terminals=np.zeros(10), timeouts=np.zeros(10)).items():
-            f[k] = v
+    bad = write_hdf5(tmp_path / "bad.hdf5", obs_dim=60, act_dim=9)
     code = train_main(["kitchen-partial", "--profile", "smoke", "--dataset", str(bad), "--out", str(tmp_path / "r")])
     assert "observations have 60 dims but the task's env has 59" in one_line_error(capsys, code)
     assert not (tmp_path / "r").exists()

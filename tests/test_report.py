@@ -7,7 +7,6 @@ import pytest
 from mdd import tracking
 from mdd.cli import report_main
 from mdd.report import tables
-from mdd.report.build import build
 
 from test_cli import one_line_error
 

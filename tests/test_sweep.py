@@ -8,7 +8,6 @@ import pytest
 from mdd.cli import resolve_dataset, sweep_main
 from mdd.sweep.runner import SweepOptions, ranked, run_sweep
 from mdd.sweep.space import space_for
-from mdd.tasks import get_task
 
 SMALL = ["--profile", "smoke", "--tasks", "maze2d-umaze", "--no-mlflow"]
 

@@ -26,20 +26,28 @@ def store_uri(store: str | None) -> str:
     return uri
 
 
-def episode_scores(uri: str, run_ids: list[str]) -> list[float]:
-    """Per-episode normalized scores of runs, from the eval.json each evaluation attached."""
-    from mlflow.tracking import MlflowClient
+class EpisodeScores:
+    """Per-episode normalized scores of runs, from the eval.json each evaluation attached
+    (downloaded once per run: rows often share runs)."""
 
-    client = MlflowClient(tracking_uri=uri)
-    out: list[float] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for rid in run_ids:
-            try:
-                path = client.download_artifacts(rid, "eval.json", tmp)
-            except Exception:  # evaluated before artifacts were attached: no per-episode scores
-                continue
-            out += json.loads(Path(path).read_text()).get("normalized", [])
-    return out
+    def __init__(self, uri: str):
+        from mdd import tracking
+
+        self.client = tracking.client(uri)
+        self.cache: dict[str, list[float]] = {}
+
+    def of_run(self, run_id: str) -> list[float]:
+        if run_id not in self.cache:
+            with tempfile.TemporaryDirectory() as tmp:
+                try:
+                    path = self.client.download_artifacts(run_id, "eval.json", tmp)
+                    self.cache[run_id] = json.loads(Path(path).read_text()).get("normalized", [])
+                except Exception:  # evaluated before evaluations attached their scores
+                    self.cache[run_id] = []
+        return self.cache[run_id]
+
+    def __call__(self, run_ids: list[str]) -> list[float]:
+        return [x for rid in run_ids for x in self.of_run(rid)]
 
 
 def _write_table(table: tables.Table, stem: Path) -> list[Path]:
@@ -51,6 +59,7 @@ def _write_table(table: tables.Table, stem: Path) -> list[Path]:
 
 def _figures(uri: str, t1: tables.Table, work: Path, sweeps: list[Path]) -> list[Path]:
     out: list[Path] = []
+    episode_scores = EpisodeScores(uri)
     for domain in tables.DOMAINS:
         try:
             tasks = domain_tasks(domain)
@@ -62,10 +71,8 @@ def _figures(uri: str, t1: tables.Table, work: Path, sweeps: list[Path]) -> list
             schedules["MDD (paper)"] = tasks[0].paper_schedule
         rows = [r for r in t1.rows if r.source == "measured" and any(r.cells.get(n) for n in names)]
         for row in rows:
-            if row.method == "best schedule":
-                for part in row.note.split("; ")[-1].split(", "):
-                    if part.startswith(domain + " "):
-                        schedules["best measured"] = part[len(domain) + 1:]
+            if row.method == "best schedule" and domain in row.schedules:
+                schedules["best measured"] = row.schedules[domain]
         # The bootstrap needs the same tasks in every row: those of the first DV row (else the first row).
         base = next((r for r in rows if r.method == "DV"), rows[0] if rows else None)
         common = [n for n in names if base is not None and base.cells.get(n)]
@@ -73,19 +80,16 @@ def _figures(uri: str, t1: tables.Table, work: Path, sweeps: list[Path]) -> list
         for row in rows:
             if not all(row.cells.get(n) for n in common):
                 continue
-            scores = {n: episode_scores(uri, row.cells[n].run_ids) for n in common}
+            scores = {n: episode_scores(row.cells[n].run_ids) for n in common}
             if common and all(scores.values()):
-                per_row[f"{row.method} ({row.note.split(';')[0]})"] = scores
+                per_row[f"{row.method} ({row.group})"] = scores
         if per_row:
             out += figures.score_intervals(per_row, work / f"scores-{domain}", f"{domain} ({', '.join(common)})")
         out += figures.schedule_diagram(schedules, work / f"schedules-{domain}", title=f"{domain} schedules")
-    for sweep in sweeps:
-        import optuna
+    import optuna
 
-        db = sweep / "study.db"
-        if not db.exists():
-            raise MddError(f"{sweep} holds no sweep (no study.db)")
-        storage = f"sqlite:///{db}"
+    for sweep in sweeps:
+        storage = f"sqlite:///{sweep / 'study.db'}"
         for summary in optuna.get_all_study_summaries(storage):
             study = optuna.load_study(study_name=summary.study_name, storage=storage)
             out += figures.sweep_figures(study, work / f"sweep-{sweep.name}")
@@ -104,6 +108,9 @@ def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = N
     t2 = tables.build_table2(measured)
     if sweeps is None:
         sweeps = sorted(p.parent for p in Path("runs/sweeps").glob("*/study.db"))
+    for sweep in sweeps:  # checked before any work, so a typo costs nothing
+        if not (sweep / "study.db").exists():
+            raise MddError(f"{sweep} holds no sweep (no study.db)")
     out_dir.mkdir(parents=True, exist_ok=True)
     # Everything is made in a scratch folder beside the output, then moved in: no half-written report.
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".partial-") as tmp:

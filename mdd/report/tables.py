@@ -11,6 +11,7 @@ and renders as an em dash.
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from dataclasses import dataclass, field
 from importlib import resources
@@ -22,10 +23,6 @@ from mdd.tasks import domain_tasks, get_task
 
 CITATION = ("Mixed-Density Diffuser: Efficient Planning with Non-Uniform Temporal Resolution "
             "(Tables 1 and 2, as published)")
-# Table 1's column groups, in the paper's order.
-DOMAINS = ("kitchen", "antmaze", "maze2d")
-# Table 2's uniform-jump ablations per domain.
-ABLATIONS = {"kitchen": (5, 6), "maze2d": (17, 25)}
 MISSING = "—"
 
 
@@ -53,6 +50,8 @@ class Row:
     source: str  # "reported" (the paper) or "measured"
     cells: dict[str, Cell | None]  # column -> cell
     note: str = ""  # which data and profile produced a measured row, or the citation key
+    group: str = ""  # a measured row's data / profile / training length (its note's first part)
+    schedules: dict[str, str] = field(default_factory=dict)  # domain -> schedule of a measured row
 
 
 @dataclass
@@ -86,9 +85,28 @@ def _column(csv_key: str) -> str:
     return f"{domain}-{rest.replace('_', '-')}"
 
 
-def _read(name: str) -> list[dict[str, str]]:
+@functools.cache
+def _read(name: str) -> tuple[dict[str, str], ...]:
     with resources.files("mdd.report").joinpath("data", name).open() as f:
-        return list(csv.DictReader(f))
+        return tuple(csv.DictReader(f))
+
+
+def _task_keys() -> list[str]:
+    return [k for k in _read("table1.csv")[0] if k not in ("method", "source")]
+
+
+# The tables' layout comes from the published data: Table 1's column groups in the paper's
+# order, and Table 2's uniform jumps J (its "DV-J" rows) per domain.
+def _ablations() -> dict[str, tuple[int, ...]]:
+    jumps: dict[str, set[int]] = {}
+    for rec in _read("table2.csv"):
+        if rec["method"].startswith("DV-"):
+            jumps.setdefault(rec["domain"], set()).add(int(rec["method"][3:]))
+    return {d: tuple(sorted(js)) for d, js in jumps.items()}
+
+
+DOMAINS = tuple(dict.fromkeys(k.split("_", 1)[0] for k in _task_keys()))
+ABLATIONS = _ablations()
 
 
 def published_table1() -> list[Row]:
@@ -112,7 +130,7 @@ def published_table2() -> dict[str, list[Row]]:
 def _columns(domains) -> list[str]:
     cols = []
     for d in domains:
-        cols += [_column(k) for k in _read("table1.csv")[0] if k.startswith(d + "_") and not k.endswith("_avg")]
+        cols += [_column(k) for k in _task_keys() if k.startswith(d + "_") and not k.endswith("_avg")]
         cols.append(f"{d} avg")
     return cols
 
@@ -133,11 +151,9 @@ class Measurement:
 
 def measured_runs(store: str | None = None) -> list[Measurement]:
     """Every evaluated training run in the MLflow store."""
-    from mlflow.tracking import MlflowClient
-
     from mdd import tracking
 
-    client = MlflowClient(tracking_uri=store) if store else tracking.client()
+    client = tracking.client(store)
     try:
         experiments = client.search_experiments()
     except Exception as exc:  # an unreachable or corrupt store
@@ -221,29 +237,32 @@ def measured_rows_table1(ms: list[Measurement], columns: list[str]) -> list[Row]
     rows = []
     for key, group in sorted(_groups(ms).items()):
         note = _note(key)
-        by_label: dict[str, list[Measurement]] = {"DV": [], "MDD": []}
-        best_labels, mdd_labels = [], []
+        chosen: dict[str, dict[str, str]] = {"DV": {}, "MDD": {}, "best schedule": {}}  # row -> domain -> schedule
+        mdd_labels = []
         for domain in DOMAINS:
             try:
                 dv, paper, _ = _task_info(domain)
             except MddError:
                 continue
             dom = [m for m in group if _domain_of(m.task) == domain]
-            by_label["DV"] += [m for m in dom if m.schedule == dv]
             best = best_schedule([m for m in dom if m.schedule != dv], domain)
+            chosen["DV"][domain] = dv
             mdd_schedule = paper or best
-            by_label["MDD"] += [m for m in dom if m.schedule == mdd_schedule]
-            if mdd_schedule and any(m.schedule == mdd_schedule for m in dom):
-                mdd_labels.append(f"{domain} {mdd_schedule} ({'paper' if paper else 'best measured'})")
+            if mdd_schedule:
+                chosen["MDD"][domain] = mdd_schedule
+                if any(m.schedule == mdd_schedule for m in dom):
+                    mdd_labels.append(f"{domain} {mdd_schedule} ({'paper' if paper else 'best measured'})")
             if best:
-                best_labels.append(f"{domain} {best}")
-                by_label.setdefault("best", []).extend(m for m in dom if m.schedule == best)
-        rows.append(_measured_row("DV", by_label["DV"], columns, note))
-        rows.append(_measured_row("MDD", by_label["MDD"], columns,
-                                  note + "; " + (", ".join(mdd_labels) or "no MDD schedule measured")))
-        if by_label.get("best"):
-            rows.append(_measured_row("best schedule", by_label["best"], columns,
-                                      note + "; " + ", ".join(best_labels)))
+                chosen["best schedule"][domain] = best
+        notes = {"DV": note, "MDD": note + "; " + (", ".join(mdd_labels) or "no MDD schedule measured"),
+                 "best schedule": note + "; " + ", ".join(f"{d} {s}" for d, s in chosen["best schedule"].items())}
+        for method, picks in chosen.items():
+            if method == "best schedule" and not picks:
+                continue
+            picked = [m for m in group if picks.get(_domain_of(m.task)) == m.schedule]
+            row = _measured_row(method, picked, columns, notes[method])
+            row.group, row.schedules = note, picks
+            rows.append(row)
     return rows
 
 

@@ -6,9 +6,10 @@ import json
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
@@ -82,6 +83,21 @@ class Task(ABC):
     @abstractmethod
     def generate_dataset(self, size: int, seed: int = 0, progress: bool = True) -> Dataset:
         """Make a D4RL-like dataset of ``size`` units (steps or episodes, as the domain counts)."""
+
+    def episode_batches(self, episodes: int, num_envs: int, make_env: Callable[[], Any],
+                        progress: bool = True) -> Iterator[tuple[list[int], list[Any], Any]]:
+        """Episode indices in batches of ``num_envs``, a fresh env for each (closed afterwards),
+        and one progress bar counting environment steps across all batches."""
+        with tqdm(total=episodes * self.episode_steps, desc=f"evaluate {self.name}", unit="step",
+                  disable=not progress, mininterval=1.0) as bar:
+            for first in range(0, episodes, num_envs):
+                ids = list(range(first, min(first + num_envs, episodes)))
+                envs = [make_env() for _ in ids]
+                try:
+                    yield ids, envs, bar
+                finally:
+                    for env in envs:
+                        env.close()
 
     @abstractmethod
     def run_episodes(self, policy: Policy, episodes: int, seed: int = 0, num_envs: int = 1,

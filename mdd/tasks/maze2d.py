@@ -109,11 +109,7 @@ class Maze2DTask(Task):
         grid = self.grid
         goal_xy = grid.cell_to_xy(self.goal_cell)
         scores = np.zeros(episodes)
-        bar = tqdm(total=episodes * self.episode_steps, desc=f"evaluate {self.name}", unit="step",
-                   disable=not progress, mininterval=1.0)
-        for first in range(0, episodes, num_envs):
-            ids = list(range(first, min(first + num_envs, episodes)))
-            envs = [self.make_env() for _ in ids]
+        for ids, envs, bar in self.episode_batches(episodes, num_envs, self.make_env, progress):
             obs = np.stack([env.reset(seed=seed + i, options={"goal_cell": np.array(self.goal_cell)})[0]["observation"]
                             for env, i in zip(envs, ids)])
             arrival = np.full(len(ids), -1)
@@ -123,10 +119,7 @@ class Maze2DTask(Task):
                 reached = np.linalg.norm(obs[:, :2] - goal_xy, axis=1) <= GOAL_RADIUS
                 arrival[(arrival < 0) & reached] = t
                 bar.update(len(ids))
-            for env in envs:
-                env.close()
             scores[ids] = np.where(arrival >= 0, self.episode_steps - arrival, 0)
-        bar.close()
         return scores
 
     def expert_policy(self) -> Policy:

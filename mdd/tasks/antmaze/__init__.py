@@ -165,11 +165,7 @@ class AntMazeTask(Task):
         grid = self.grid
         goal_xy = grid.cell_to_xy(self.goal_cell)
         success = np.zeros(episodes)
-        bar = tqdm(total=episodes * self.episode_steps, desc=f"evaluate {self.name}", unit="step",
-                   disable=not progress, mininterval=1.0)
-        for first in range(0, episodes, num_envs):
-            ids = list(range(first, min(first + num_envs, episodes)))
-            envs = [self.make_env() for _ in ids]
+        for ids, envs, bar in self.episode_batches(episodes, num_envs, self.make_env, progress):
             for env, i in zip(envs, ids):
                 env.reset(seed=seed + i, options={"reset_cell": np.array(START_CELL),
                                                   "goal_cell": np.array(self.goal_cell)})
@@ -185,10 +181,7 @@ class AntMazeTask(Task):
                 bar.update(len(ids))
                 if reached.all():
                     break
-            for env in envs:
-                env.close()
             success[ids] = reached
-        bar.close()
         return success
 
     def expert_policy(self) -> Policy:

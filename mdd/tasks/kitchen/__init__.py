@@ -45,12 +45,8 @@ ACTION_NOISE = 0.1
 GENERATOR_VERSION = "1"
 
 
-def _register_envs() -> None:
-    robotics()
-
-
 def make_env(tasks: tuple[str, ...] = TARGETS, **kwargs) -> gym.Env:
-    _register_envs()
+    robotics()
     unknown = [t for t in tasks if t not in SUBTASKS]
     if unknown:
         raise MddError(f"unknown kitchen subtask {unknown[0]!r}: choose from {', '.join(SUBTASKS)}")
@@ -139,11 +135,7 @@ class KitchenTask(Task):
     def run_episodes(self, policy: Policy, episodes: int, seed: int = 0, num_envs: int = 1,
                      progress: bool = True) -> np.ndarray:
         scores = np.zeros(episodes)
-        bar = tqdm(total=episodes * self.episode_steps, desc=f"evaluate {self.name}", unit="step",
-                   disable=not progress, mininterval=1.0)
-        for first in range(0, episodes, num_envs):
-            ids = list(range(first, min(first + num_envs, episodes)))
-            envs = [make_env() for _ in ids]
+        for ids, envs, bar in self.episode_batches(episodes, num_envs, make_env, progress):
             obs = np.stack([env.reset(seed=seed + i)[0]["observation"] for env, i in zip(envs, ids)])
             active = np.ones(len(ids), bool)
             done: list[set[str]] = [set() for _ in ids]
@@ -157,10 +149,7 @@ class KitchenTask(Task):
                 bar.update(len(ids))
                 if not active.any():
                     break
-            for env in envs:
-                env.close()
             scores[ids] = [len(d & set(TARGETS)) for d in done]
-        bar.close()
         return scores
 
     def compute_reference_scores(self, episodes: int) -> ReferenceScores:
