@@ -3,7 +3,7 @@
     python benchmarks/bench_data.py kitchen --episodes 50          # per-subtask and full-sequence success
     python benchmarks/bench_data.py generate kitchen-partial --size 50
     python benchmarks/bench_data.py generate antmaze-medium-diverse --size 20000
-    python benchmarks/bench_data.py antmaze --episodes 100         # controller waypoint success
+    python benchmarks/bench_data.py antmaze --episodes 100         # controller waypoint success, navigator success per maze
 
 Prints JSON with the machine named. Success is measured on seeds that data generation never
 uses (10_000 + i), so it says how good the demonstrator is, not how the datasets were drawn.
@@ -48,8 +48,8 @@ def antmaze(episodes: int) -> dict:
     for name in ("antmaze-medium-diverse", "antmaze-large-diverse"):
         task = get_task(name)
         start = time.perf_counter()
-        success = task.run_episodes(task.expert_policy(), episodes=min(episodes, 20), seed=10_000,
-                                    num_envs=min(episodes, 20), progress=False)
+        success = task.run_episodes(task.expert_policy(), episodes=min(episodes, 40), seed=10_000,
+                                    num_envs=min(episodes, 40), progress=False)
         out[f"{name} navigator success"] = float(success.mean())
         out[f"{name} navigator seconds"] = time.perf_counter() - start
     return out

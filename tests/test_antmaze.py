@@ -86,3 +86,24 @@ def test_generated_dataset_follows_the_format():
     inside = ~ds.timeouts[:-1]  # the next row starts a new episode after a timeout
     np.testing.assert_array_equal(ds.rewards[:-1][inside].astype(bool), reached[inside])
     assert ds.meta["style"] == "play" and ds.meta["env_id"] == "AntMaze_Medium-v4"
+
+
+def test_carrot_follows_the_path_of_cell_centers():
+    from mdd.tasks.grid import MazeGrid
+
+    grid = MazeGrid([[1, 1, 1, 1], [1, 0, 0, 1], [1, 1, 0, 1], [1, 1, 1, 1]])  # (1,1) -> (1,2) -> (2,2)
+    goal_cell, goal_xy = (2, 2), np.array([0.5, -0.6])
+    start = grid.cell_to_xy((1, 1))
+    np.testing.assert_allclose(grid.path(start, goal_cell, goal_xy), [[-0.5, 0.5], [0.5, 0.5], [0.5, -0.6]])
+    np.testing.assert_allclose(grid.carrot(start, goal_cell, goal_xy, 0.5), [0.0, 0.5])
+    # off the center line: measured from the projection on the path, so it pulls back onto it
+    np.testing.assert_allclose(grid.carrot(start + [0.2, 0.3], goal_cell, goal_xy, 0.5), [0.2, 0.5])
+    np.testing.assert_allclose(grid.carrot(start, goal_cell, goal_xy, 1.5), [0.5, 0.0])  # round the corner
+    np.testing.assert_allclose(grid.carrot(start, goal_cell, goal_xy, 9.0), goal_xy)
+    np.testing.assert_allclose(grid.carrot(np.array([0.4, -0.3]), goal_cell, goal_xy, 0.5), goal_xy)  # goal cell
+
+
+def test_expert_navigator_reaches_the_medium_goal():
+    task = get_task("antmaze-medium-diverse")
+    success = task.run_episodes(task.expert_policy(), 4, seed=10_000, num_envs=4, progress=False)
+    assert success.mean() >= 0.5  # 92% over 40 episodes when it was committed

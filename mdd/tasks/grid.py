@@ -51,3 +51,31 @@ class MazeGrid:
             return goal_xy
         nxt = self.next_cells(goal_cell)[cell]
         return goal_xy if nxt == goal_cell else self.cell_to_xy(nxt)
+
+    def path(self, xy: np.ndarray, goal_cell: tuple[int, int], goal_xy: np.ndarray) -> np.ndarray:
+        """The cell centers from ``xy``'s cell to the goal, the last replaced by ``goal_xy``."""
+        cell, nxt = self.xy_to_cell(xy), self.next_cells(goal_cell)
+        points = [self.cell_to_xy(cell)]
+        while cell != goal_cell and cell in nxt:
+            cell = nxt[cell]
+            points.append(self.cell_to_xy(cell))
+        points[-1] = np.asarray(goal_xy, dtype=float)
+        return np.stack(points)
+
+    def carrot(self, xy: np.ndarray, goal_cell: tuple[int, int], goal_xy: np.ndarray,
+               lookahead: float) -> np.ndarray:
+        """Pure pursuit: the point ``lookahead`` further along the path of cell centers than
+        ``xy``'s projection on it. Following it keeps a walker on the corridors' center lines
+        and moving through cell centers instead of stopping at each one."""
+        points = self.path(xy, goal_cell, goal_xy)
+        if len(points) == 1:
+            return points[0]
+        a, b = points[0], points[1]
+        t = np.clip(np.dot(xy - a, b - a) / max(np.dot(b - a, b - a), 1e-12), 0.0, 1.0)
+        here, left = a + t * (b - a), lookahead
+        for target in points[1:]:
+            step = np.linalg.norm(target - here)
+            if step >= left:
+                return here + (target - here) * (left / step)
+            here, left = target, left - step
+        return points[-1]

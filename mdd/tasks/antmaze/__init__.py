@@ -2,8 +2,9 @@
 
 Data (D4RL's recipe): episodes of up to 1000 steps (one ends early if the ant flips over) in
 which the ant chases goal cells; the maze grid's
-Q-iteration (shared with Maze2D) names the next cell, and the SAC goal-reaching controller
-(``controller.py``, weights committed) walks to it, with Gaussian action noise. ``diverse``
+Q-iteration (shared with Maze2D) gives the path of cell centers, and the SAC goal-reaching
+controller (``controller.py``, weights committed) follows a point a short way ahead of the ant
+on that path (pure pursuit), with Gaussian action noise. ``diverse``
 starts and goals are random open cells; ``play`` starts and goals are hand-picked cells spread
 over the maze. Observations are D4RL's 29 values: the torso's x, y, then the env's 27
 (height, orientation, joint angles and all velocities). ``rewards`` are the evaluation goal's
@@ -38,7 +39,11 @@ EPISODE_STEPS = 1000
 ACTION_NOISE = 0.2
 SCALING = 4.0  # maze cell size of gymnasium-robotics' AntMaze (and D4RL's)
 START_CELL = (1, 1)
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
+# How far ahead on the path the controller's waypoint sits. Short: the ant keeps to the
+# corridors' center lines and falls less (measured: 1.0 beat 1.5 and 2.0 on both mazes), at some
+# cost in speed.
+LOOKAHEAD = 1.0
 PLAY_CELLS = {
     "medium": [(1, 1), (1, 5), (1, 6), (2, 6), (4, 1), (4, 5), (5, 4), (6, 1), (6, 6)],
     "large": [(1, 1), (1, 6), (1, 10), (3, 4), (3, 9), (5, 1), (5, 7), (7, 1), (7, 5), (7, 9)],
@@ -88,7 +93,7 @@ class AntMazeTask(Task):
         raise MddError(f"unknown AntMaze dataset style {self.style!r}: choose play or diverse")
 
     def navigator(self, grid: MazeGrid):
-        """Waypoint expert: maze-grid waypoints for the goal-reaching controller."""
+        """Waypoint expert: pure pursuit of the maze grid's path by the goal-reaching controller."""
         import torch
 
         from mdd.tasks.antmaze.controller import Controller
@@ -97,7 +102,7 @@ class AntMazeTask(Task):
         controller = Controller()
 
         def act(obs: np.ndarray, goal_cell, goal_xy) -> np.ndarray:
-            waypoints = np.stack([grid.waypoint(o[:2], goal_cell, goal_xy) for o in obs])
+            waypoints = np.stack([grid.carrot(o[:2], goal_cell, goal_xy, LOOKAHEAD) for o in obs])
             return controller(obs[:, 2:], obs[:, :2], waypoints)
 
         return act
@@ -151,7 +156,7 @@ class AntMazeTask(Task):
         meta = {
             "task": self.name, "env_id": self.env_id,
             "env_kwargs": {"continuing_task": True, "reset_target": False},
-            "seed": seed, "generator": "mdd.tasks.antmaze:waypoints+sac-controller",
+            "seed": seed, "generator": "mdd.tasks.antmaze:pure-pursuit+sac-controller", "lookahead": LOOKAHEAD,
             "generator_version": GENERATOR_VERSION, "action_noise": ACTION_NOISE, "style": self.style,
             "eval_goal_cell": list(self.goal_cell), "ref_min_score": 0.0, "ref_max_score": 1.0,
             "observation": "x, y, then the env's 27 (D4RL's 29)",
