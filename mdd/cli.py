@@ -60,10 +60,16 @@ def resolve_dataset(task, source: str | None, size: int | None = None, seed: int
     path = task.default_dataset_path()
     if size != task.default_dataset_size or seed:
         path = path.with_name(f"{task.name}-{size}-s{seed}.hdf5")
-    if not path.exists():
-        print(f"generating {task.name} dataset ({size}) into {path}", file=sys.stderr)
+    ds = loaders.load_dataset(str(path)) if path.exists() else None
+    # only files this project generated carry a generator version; a user's own file is kept
+    made_by = ds.meta.get("generator_version") if ds is not None else None
+    stale = made_by is not None and str(made_by) != task.generator_version
+    if ds is None or stale:
+        why = (f"its generator version {made_by} is not the current "
+               f"{task.generator_version}: regenerating" if stale else "generating")
+        print(f"{task.name} dataset ({size}) at {path}: {why}", file=sys.stderr)
         storage.save(task.generate_dataset(size, seed=seed, progress=progress), path)
-    ds = loaders.load_dataset(str(path))
+        ds = loaders.load_dataset(str(path))
     return ds.validate(f"dataset {path}", task.obs_dim, task.act_dim), str(path)
 
 

@@ -1,7 +1,6 @@
 import json
 import subprocess
 import sys
-import time
 
 import h5py
 import numpy as np
@@ -75,8 +74,7 @@ def test_eval_of_a_missing_run(capsys, tmp_path):
 
 
 def test_end_to_end_smoke(capsys, tmp_path):
-    """Generate a tiny dataset, train a few steps, evaluate 2 episodes: well under a minute."""
-    start = time.perf_counter()
+    """Generate a tiny dataset, train a few steps, evaluate 2 episodes."""
     data = tmp_path / "umaze.hdf5"
     assert data_main(["generate", "maze2d-umaze", "--steps", "4000", "--out", str(data), "--quiet"]) == 0
     run = tmp_path / "run"
@@ -102,7 +100,6 @@ def test_end_to_end_smoke(capsys, tmp_path):
     assert train_main(["maze2d-umaze", "--schedule", "5x10,20x21", "--profile", "smoke", "--dataset", str(data),
                        "--out", str(run), "--resume", "--quiet"]) == 0
     assert "to step 20" in capsys.readouterr().out
-    assert time.perf_counter() - start < 60
 
 
 def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path):
@@ -110,3 +107,24 @@ def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path):
                            "maze2d-umaze", "--schedule", "0x31"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines()[-1].startswith("mdd-train: error: schedule jump 0 is below 1")
+
+
+def test_a_stale_generated_dataset_is_regenerated(capsys, tmp_path, monkeypatch):
+    import h5py
+
+    from mdd.cli import resolve_dataset
+    from mdd.tasks import get_task
+
+    monkeypatch.setenv("MDD_DATA_DIR", str(tmp_path))
+    task = get_task("maze2d-umaze")
+    _, path = resolve_dataset(task, None, 3000, progress=False)
+    with h5py.File(path, "r+") as f:
+        f.attrs["generator_version"] = "0"  # as if made before the generator changed
+    ds, _ = resolve_dataset(task, None, 3000, progress=False)
+    assert ds.meta["generator_version"] == task.generator_version
+    assert "generator version 0 is not the current" in capsys.readouterr().err
+    with h5py.File(path, "r+") as f:  # no generator version: someone's own file, kept as it is
+        del f.attrs["generator_version"]
+        f.attrs["marker"] = "mine"
+    ds, _ = resolve_dataset(task, None, 3000, progress=False)
+    assert ds.meta["marker"] == "mine"

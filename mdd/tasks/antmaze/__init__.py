@@ -39,7 +39,7 @@ EPISODE_STEPS = 1000
 ACTION_NOISE = 0.2
 SCALING = 4.0  # maze cell size of gymnasium-robotics' AntMaze (and D4RL's)
 START_CELL = (1, 1)
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
 # How far ahead on the path the controller's waypoint sits. Short: the ant keeps to the
 # corridors' center lines and falls less (measured: 1.0 beat 1.5 and 2.0 on both mazes), at some
 # cost in speed.
@@ -107,6 +107,12 @@ class AntMazeTask(Task):
 
         return act
 
+    @staticmethod
+    def _controller_steps() -> int:
+        from mdd.tasks.antmaze.controller import Controller
+
+        return int(Controller().meta["steps"])
+
     # -- data -----------------------------------------------------------------------------
     def generate_dataset(self, size: int, seed: int = 0, progress: bool = True) -> Dataset:
         grid = self.grid
@@ -157,6 +163,7 @@ class AntMazeTask(Task):
             "task": self.name, "env_id": self.env_id,
             "env_kwargs": {"continuing_task": True, "reset_target": False},
             "seed": seed, "generator": "mdd.tasks.antmaze:pure-pursuit+sac-controller", "lookahead": LOOKAHEAD,
+            "controller_steps": self._controller_steps(),
             "generator_version": GENERATOR_VERSION, "action_noise": ACTION_NOISE, "style": self.style,
             "eval_goal_cell": list(self.goal_cell), "ref_min_score": 0.0, "ref_max_score": 1.0,
             "observation": "x, y, then the env's 27 (D4RL's 29)",
