@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+
 import numpy as np
 
 from bench_core import cpu_name  # same folder: the machine named the same way
@@ -38,11 +39,12 @@ def progress(run_dir: str, episodes: int, seed: int = 0, threads: int = 1) -> di
     success = task.run_episodes(policy, episodes, seed=seed, num_envs=episodes, progress=True)
     tr = np.stack(trace)  # (steps, episodes, 3)
     left = np.array([cells_left(xy) for xy in tr[-1, :, :2]])
+    path_cells = cells_left(grid.cell_to_xy(START_CELL))
     walked = np.linalg.norm(np.diff(tr[:, :, :2], axis=0), axis=2).sum(0)
     return {"run": run_dir, "task": task.name, "schedule": state["schedule"], "step": int(state["step"]),
             "machine": cpu_name(), "episodes": episodes, "seed": seed,
-            "success": success.tolist(), "path_cells": cells_left(grid.cell_to_xy(START_CELL)),
-            "cells_left": left.tolist(), "mean_cells_covered": float(cells_left(grid.cell_to_xy(START_CELL)) - left.mean()),
+            "success": success.tolist(), "path_cells": path_cells,
+            "cells_left": left.tolist(), "mean_cells_covered": float(path_cells - left.mean()),
             "flipped": (tr[:, :, 2] < FALLEN_Z).any(0).tolist(), "mean_walked": float(walked.mean())}
 
 

@@ -16,6 +16,7 @@ from mdd.data.windows import ValueSpec
 from mdd.paths import data_dir
 from mdd.schedule import Schedule
 
+
 def robotics():
     """gymnasium_robotics with its environments registered, imported without the notice it prints
     to stderr on import (about Adroit reward changes; no Adroit env is used here)."""

@@ -32,7 +32,7 @@ from mdd.errors import MddError
 from mdd.tasks import register
 from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
 from mdd.tasks.grid import MazeGrid
-from mdd.tasks.antmaze.controller import FALLEN_Z
+from mdd.tasks.antmaze.controller import FALLEN_Z, Controller
 
 GOAL_RADIUS = 0.5
 EPISODE_STEPS = 1000
@@ -92,14 +92,11 @@ class AntMazeTask(Task):
             return grid.open_cells
         raise MddError(f"unknown AntMaze dataset style {self.style!r}: choose play or diverse")
 
-    def navigator(self, grid: MazeGrid):
+    def navigator(self, grid: MazeGrid, controller):
         """Waypoint expert: pure pursuit of the maze grid's path by the goal-reaching controller."""
         import torch
 
-        from mdd.tasks.antmaze.controller import Controller
-
         torch.set_num_threads(1)  # one small MLP per step: threads only add overhead
-        controller = Controller()
 
         def act(obs: np.ndarray, goal_cell, goal_xy) -> np.ndarray:
             waypoints = np.stack([grid.carrot(o[:2], goal_cell, goal_xy, LOOKAHEAD) for o in obs])
@@ -107,18 +104,13 @@ class AntMazeTask(Task):
 
         return act
 
-    @staticmethod
-    def _controller_steps() -> int:
-        from mdd.tasks.antmaze.controller import Controller
-
-        return int(Controller().meta["steps"])
-
     # -- data -----------------------------------------------------------------------------
     def generate_dataset(self, size: int, seed: int = 0, progress: bool = True) -> Dataset:
         grid = self.grid
         cells = self._cells(grid)
         rng = np.random.default_rng(seed)
-        nav = self.navigator(grid)
+        controller = Controller()
+        nav = self.navigator(grid, controller)
         env = self.make_env()
         eval_goal = grid.cell_to_xy(self.goal_cell)
         obs_dim = self.obs_dim
@@ -163,7 +155,7 @@ class AntMazeTask(Task):
             "task": self.name, "env_id": self.env_id,
             "env_kwargs": {"continuing_task": True, "reset_target": False},
             "seed": seed, "generator": "mdd.tasks.antmaze:pure-pursuit+sac-controller", "lookahead": LOOKAHEAD,
-            "controller_steps": self._controller_steps(),
+            "controller_steps": int(controller.meta["steps"]),
             "generator_version": GENERATOR_VERSION, "action_noise": ACTION_NOISE, "style": self.style,
             "eval_goal_cell": list(self.goal_cell), "ref_min_score": 0.0, "ref_max_score": 1.0,
             "observation": "x, y, then the env's 27 (D4RL's 29)",
@@ -198,7 +190,7 @@ class AntMazeTask(Task):
 
     def expert_policy(self) -> Policy:
         grid = self.grid
-        nav = self.navigator(grid)
+        nav = self.navigator(grid, Controller())
         goal_xy = grid.cell_to_xy(self.goal_cell)
         return lambda obs: nav(obs, self.goal_cell, goal_xy)
 
