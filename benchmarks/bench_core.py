@@ -1,12 +1,18 @@
-"""Speed of the core loop: one training iteration and one MCSS decision.
+"""Speed of the core: one training iteration and one MCSS decision, against the machine's peak and DV.
 
-    python benchmarks/bench_core.py --profile paper --state-dim 4
-    python benchmarks/bench_core.py --profile cpu --json out.json
+    python benchmarks/bench_core.py                      # DV's paper config, state dims 4 and 60
+    python benchmarks/bench_core.py --vs-dv --dv-src ../dvscratch --dv-python ../dvvenv/bin/python
+    python benchmarks/bench_core.py --profile cpu --state-dims 60 --set plan.solver=dpm++2m
+    python benchmarks/bench_core.py --set train.device=cuda --set plan.num_envs=50
 
-Reports milliseconds with the machine named, and for the paper profile the ratio to DV's
-reference implementation measured on this machine kind (../shared/REFERENCE.md: 629 ms per
-iteration and 824 ms per 50-candidate decision at state dim 4, 702 / 861 ms at state dim 60).
-Random data stands in for a dataset: speed does not depend on its content.
+For each figure: the median milliseconds after warm-up (and compilation), the FLOPs of one
+call counted from the shapes (torch.utils.flop_counter on an eager fp32 copy of the same
+call), the achieved GFLOP/s and its fraction of this machine's fp32 and bf16 matmul peaks
+(2048^2 matmuls, measured in the same run). ``--vs-dv`` also runs DV's own code at the same
+config in a separate interpreter (../shared/peers/dv_bench.py; its README says how to lay DV
+out outside this repository) and reports the speed-up. Output: a Markdown table on stdout
+and, with ``--json``, the numbers. Random data stands in for a dataset: speed does not
+depend on its content.
 """
 
 from __future__ import annotations
@@ -15,10 +21,15 @@ import argparse
 import json
 import os
 import platform
+import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from mdd.config import parse_set_args, resolve
 from mdd.data.storage import Dataset
@@ -27,7 +38,9 @@ from mdd.planner import MCSSPlanner
 from mdd.schedule import Schedule
 from mdd.train import Trainer
 
-DV_REFERENCE_MS = {4: {"iteration": 629, "decision": 824}, 60: {"iteration": 702, "decision": 861}}
+DV_BENCH = Path(__file__).resolve().parents[2] / "shared" / "peers" / "dv_bench.py"
+# The configs DV's bench measures: (name, state dim, action dim, schedule).
+CONFIGS = {4: ("maze2d", 2, "15x31"), 60: ("kitchen", 9, "4x31")}
 
 
 class _BenchTask:
@@ -57,49 +70,122 @@ def cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def timed(fn, repeats: int) -> float:
-    fn()  # warm-up
-    start = time.perf_counter()
-    for _ in range(repeats):
+def median_ms(fn, repeats: int, warmup: int = 3, sync=lambda: None) -> float:
+    for _ in range(warmup):  # the first calls compile
         fn()
-    return (time.perf_counter() - start) / repeats * 1000
+    sync()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        sync()
+        times.append((time.perf_counter() - start) * 1000)
+    return statistics.median(times)
+
+
+def matmul_peak(dtype: torch.dtype, device: str, n: int = 2048) -> float:
+    """GFLOP/s of an n x n matmul in ``dtype``."""
+    a, b = (torch.randn(n, n, device=device).to(dtype) for _ in range(2))
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    ms = median_ms(lambda: a @ b, repeats=10, sync=sync)
+    return 2 * n**3 / ms / 1e6
+
+
+def count_flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def build(profile: str, overrides: dict, state_dim: int, act_dim: int, schedule: str) -> tuple[Trainer, MCSSPlanner]:
+    cfg = resolve(profile, overrides=overrides)
+    trainer = Trainer(_BenchTask(), Schedule.parse(schedule), cfg, random_dataset(20_000, state_dim, act_dim))
+    return trainer, MCSSPlanner(trainer.agent, trainer.normalizer, device=cfg.train.device)
+
+
+def measure(profile: str, overrides: dict, state_dim: int, repeats: int, envs: int) -> dict:
+    _, act_dim, schedule = CONFIGS.get(state_dim, ("custom", 2, "4x31"))
+    trainer, planner = build(profile, overrides, state_dim, act_dim, schedule)
+    dev = trainer.cfg.train.device
+    sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
+    obs = torch.randn(envs, state_dim, device=dev)
+    train_ms = median_ms(trainer.train_step, repeats, sync=sync)
+    decide_ms = median_ms(lambda: planner.act(obs), repeats, sync=sync)
+    # FLOPs from an eager fp32 twin: the same shapes, with every op visible to the counter.
+    eager = {**overrides, "train.compile": False, "plan.compile": False,
+             "train.precision": "fp32", "plan.precision": "fp32"}
+    twin_trainer, twin_planner = build(profile, eager, state_dim, act_dim, schedule)
+    train_flops = count_flops(twin_trainer.train_step)
+    decide_flops = count_flops(lambda: twin_planner.act(obs))
+    return {"state_dim": state_dim, "schedule": schedule, "batch_size": trainer.cfg.train.batch_size,
+            "candidates": trainer.cfg.plan.candidates, "sampling_steps": trainer.cfg.plan.sampling_steps,
+            "solver": trainer.cfg.plan.solver, "envs": envs,
+            "train_precision": str(trainer.dtype or torch.float32).replace("torch.", ""),
+            "plan_precision": str(planner.dtype or torch.float32).replace("torch.", ""),
+            "compiled": planner.denoiser.is_compiled,
+            "iteration_ms": round(train_ms, 1), "iteration_gflop": round(train_flops / 1e9, 1),
+            "decision_ms": round(decide_ms, 1), "decision_gflop": round(decide_flops / 1e9, 1)}
+
+
+def run_dv(dv_src: str, python: str, threads: int) -> dict[int, dict]:
+    """DV's figures from its own code, measured now by ../shared/peers/dv_bench.py."""
+    env = {**os.environ, "DV_SRC": dv_src, "THREADS": str(threads)}
+    out = subprocess.run([python, str(DV_BENCH)], env=env, capture_output=True, text=True, check=True).stdout
+    by_task = {json.loads(line)["task"]: json.loads(line) for line in out.splitlines() if line.startswith("{")}
+    return {dim: {"iteration_ms": by_task[name]["train_iter_ms"], "decision_ms": by_task[name]["plan_1env_50cand_ms"]}
+            for dim, (name, _, _) in CONFIGS.items() if name in by_task}
+
+
+def table(rows: list[dict], peaks: dict[str, float], machine: str) -> str:
+    lines = [f"Machine: {machine}. Matmul peak (2048^2): fp32 {peaks['fp32']:.0f} GFLOP/s, "
+             f"bf16 {peaks['bf16']:.0f} GFLOP/s.", "",
+             "| figure | state dim | precision | ms (median) | GFLOP | GFLOP/s | % fp32 peak | % bf16 peak | DV ms | speed-up vs DV |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for fig, prec in (("iteration", r["train_precision"]), ("decision", r["plan_precision"])):
+            ms, gflop = r[f"{fig}_ms"], r[f"{fig}_gflop"]
+            rate = gflop / ms * 1000
+            dv = r.get(f"dv_{fig}_ms")
+            lines.append(f"| {'training iteration' if fig == 'iteration' else 'MCSS decision'} | {r['state_dim']} | "
+                         f"{prec} | {ms:.1f} | {gflop:.1f} | {rate:.0f} | {100 * rate / peaks['fp32']:.0f}% | "
+                         f"{100 * rate / peaks['bf16']:.0f}% | {dv if dv else '-'} | "
+                         f"{f'{dv / ms:.1f}x' if dv else '-'} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--profile", default="paper")
-    p.add_argument("--schedule", default="15x31")
-    p.add_argument("--state-dim", type=int, default=4)
-    p.add_argument("--act-dim", type=int, default=2)
+    p.add_argument("--state-dims", type=int, nargs="+", default=[4, 60])
     p.add_argument("--envs", type=int, default=1, help="environments per MCSS decision")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("--threads", type=int, default=2)
     p.add_argument("--set", action="append", default=[])
+    p.add_argument("--vs-dv", action="store_true", help="also time DV's own code (needs --dv-src)")
+    p.add_argument("--dv-src", default=os.environ.get("DV_SRC"), help="scratch folder holding DV's cleandiffuser/")
+    p.add_argument("--dv-python", default=sys.executable, help="interpreter of the venv DV runs in")
     p.add_argument("--json", default=None)
     args = p.parse_args()
+    if args.vs_dv and not args.dv_src:
+        p.error("--vs-dv needs --dv-src (or DV_SRC): see ../shared/peers/README.md")
 
-    overrides = {"train.threads": 2, **parse_set_args(args.set)}
-    cfg = resolve(args.profile, overrides=overrides)
-    schedule = Schedule.parse(args.schedule)
-    trainer = Trainer(_BenchTask(), schedule, cfg, random_dataset(20_000, args.state_dim, args.act_dim))
-    iteration_ms = timed(trainer.train_step, args.repeats)
-    planner = MCSSPlanner(trainer.agent, trainer.normalizer)
-    obs = torch.randn(args.envs, args.state_dim)
-    decision_ms = timed(lambda: planner.act(obs), args.repeats)
-
-    device = torch.cuda.get_device_name() if cfg.train.device.startswith("cuda") else cpu_name()
-    result = {"profile": args.profile, "schedule": str(schedule), "state_dim": args.state_dim,
-              "batch_size": cfg.train.batch_size, "candidates": cfg.plan.candidates, "envs": args.envs,
-              "iteration_ms": round(iteration_ms, 1), "decision_ms": round(decision_ms, 1),
-              "device": device, "threads": torch.get_num_threads(), "torch": torch.__version__,
-              "cpus": os.cpu_count()}
-    ref = DV_REFERENCE_MS.get(args.state_dim)
-    if args.profile == "paper" and args.envs == 1 and ref and not cfg.train.device.startswith("cuda"):
-        result["iteration_vs_dv_reference"] = round(iteration_ms / ref["iteration"], 2)
-        result["decision_vs_dv_reference"] = round(decision_ms / ref["decision"], 2)
-    print(json.dumps(result, indent=2))
+    torch.set_num_threads(args.threads)
+    overrides = {"train.threads": args.threads, **parse_set_args(args.set)}
+    device = resolve(args.profile, overrides=overrides).train.device
+    peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
+    rows = [measure(args.profile, overrides, dim, args.repeats, args.envs) for dim in args.state_dims]
+    if args.vs_dv:
+        dv = run_dv(args.dv_src, args.dv_python, args.threads)
+        for r in rows:
+            for fig in ("iteration", "decision"):
+                if r["state_dim"] in dv:
+                    r[f"dv_{fig}_ms"] = dv[r["state_dim"]][f"{fig}_ms"]
+    machine = (torch.cuda.get_device_name() if device.startswith("cuda") else
+               f"{cpu_name()}, {args.threads} threads") + f", torch {torch.__version__}"
+    print(table(rows, peaks, machine))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+        Path(args.json).write_text(json.dumps({"machine": machine, "profile": args.profile, "peaks_gflops": peaks,
+                                               "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import torch
 from mdd.errors import CheckpointError
 
 FORMAT = "mdd-checkpoint"
-VERSION = 1
+VERSION = 2  # 2: DV-form DiT, critic and inverse dynamics (issue 13); version-1 weights do not fit
 NAME = "checkpoint.pt"
 
 

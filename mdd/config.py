@@ -14,13 +14,19 @@ from typing import Any, get_type_hints
 
 from mdd.errors import ConfigError
 
+PRECISIONS = ("auto", "fp32", "bf16")
+SOLVERS = ("ddim", "dpm++2m")
+TIME_EMBEDDINGS = ("dv", "index", "offset")
+
 
 @dataclass
 class PlannerConfig:
     d_model: int = 256
     depth: int = 2
     cond_dim: int = 128  # width of the noise-level (condition) embedding
-    time_embedding: str = "index"  # "index" (DV) or "offset" (each token's real time offset)
+    # Token positions: "dv" (the index, embedded as DV's code does: one surviving frequency),
+    # "index" (the index, full sinusoid) or "offset" (each token's real time offset, full sinusoid).
+    time_embedding: str = "dv"
     lr: float = 2e-4
     ema: float = 0.9999
 
@@ -30,6 +36,10 @@ class CriticConfig:
     d_model: int = 256
     depth: int = 2
     lr: float = 3e-4
+    # DV trains its critic on a cosine schedule over the planner's steps and scores with the
+    # 200k-step checkpoint: the critic takes ``steps`` gradient steps (0 = every step), then stays.
+    steps: int = 200_000
+    lr_schedule: str = "cosine"  # "cosine" over train.steps (DV), or "constant"
 
 
 @dataclass
@@ -37,8 +47,9 @@ class InvDynConfig:
     hidden: int = 256
     layers: int = 3
     emb_dim: int = 64
-    steps: int = 10  # DDPM steps
-    temperature: float = 0.5
+    steps: int = 10  # DDPM noise levels
+    sampling_steps: int = 10  # DDPM steps when acting (DV: 10)
+    temperature: float = 0.5  # scales the initial noise only (DV)
     lr: float = 3e-4
     ema: float = 0.995
 
@@ -51,6 +62,8 @@ class TrainConfig:
     threads: int = 0  # torch intra-op threads; 0 leaves torch's default
     device: str = "cpu"
     gpus: float = 0.0  # GPU share a sweep worker reserves for one trial (Ray resources)
+    precision: str = "auto"  # "auto" (bf16 on AMX/AVX-512-bf16 CPUs and CUDA, else fp32), "fp32", "bf16"
+    compile: bool = True  # torch.compile the networks (falls back to eager where inductor cannot build)
     log_every: int = 1000
     checkpoint_every: int = 50_000
 
@@ -61,6 +74,9 @@ class PlanConfig:
     sampling_steps: int = 20  # DDIM steps
     temperature: float = 1.0
     num_envs: int = 50  # environments stepped in parallel during evaluation
+    solver: str = "ddim"  # reverse process: "ddim" (DV) or "dpm++2m" (DPM-Solver++ 2M, fewer steps)
+    precision: str = "auto"  # as train.precision; checkpoints are fp32 and evaluate in either
+    compile: bool = True  # torch.compile the eval networks with frozen weights
 
 
 @dataclass
@@ -70,7 +86,7 @@ class DataConfig:
 
 @dataclass
 class EvalConfig:
-    episodes: int = 20  # final evaluation episodes per task (mdd-eval's default, a sweep's final rung)
+    episodes: int = 150  # final evaluation episodes per task (mdd-eval's default, a sweep's final rung): Table 1's seeds
     rung_episodes: int = 5  # episodes at a sweep's intermediate (pruning) evaluations
 
 
@@ -117,6 +133,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "plan.candidates": 16,
         "plan.sampling_steps": 10,
         "plan.num_envs": 20,
+        "eval.episodes": 20,
     },
     "smoke": {
         "data.size": 20_000,
@@ -129,14 +146,17 @@ PROFILES: dict[str, dict[str, Any]] = {
         "invdyn.hidden": 32,
         "invdyn.emb_dim": 16,
         "invdyn.steps": 4,
+        "invdyn.sampling_steps": 4,
         "train.steps": 20,
         "train.batch_size": 16,
         "train.threads": 1,
+        "train.compile": False,  # tests stay fast; test_accel covers the compiled path
         "train.log_every": 5,
         "train.checkpoint_every": 10,
         "plan.candidates": 4,
         "plan.sampling_steps": 3,
         "plan.num_envs": 4,
+        "plan.compile": False,
         "eval.episodes": 2,
         "eval.rung_episodes": 1,
     },
@@ -210,10 +230,18 @@ def _check(cfg: Config) -> None:
     for key, d in {"planner.d_model": cfg.planner.d_model, "critic.d_model": cfg.critic.d_model}.items():
         if d % 32:
             raise ConfigError(f"config value {key}={d} must be a multiple of 32 (heads = d_model/64)")
-    if cfg.planner.time_embedding not in {"index", "offset"}:
-        raise ConfigError(
-            f"config value planner.time_embedding={cfg.planner.time_embedding!r}: use 'index' or 'offset'"
-        )
+    choices = {"train.precision": (cfg.train.precision, PRECISIONS), "plan.precision": (cfg.plan.precision, PRECISIONS),
+               "plan.solver": (cfg.plan.solver, SOLVERS), "critic.lr_schedule": (cfg.critic.lr_schedule, ("constant", "cosine"))}
+    for key, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise ConfigError(f"config value {key}={value!r}: use one of {', '.join(allowed)}")
+    if cfg.critic.steps < 0:
+        raise ConfigError(f"config value critic.steps={cfg.critic.steps} must be >= 0 (0 = every step)")
+    if not 1 <= cfg.invdyn.sampling_steps <= cfg.invdyn.steps:
+        raise ConfigError(f"config value invdyn.sampling_steps={cfg.invdyn.sampling_steps} must be in 1..invdyn.steps")
+    if cfg.planner.time_embedding not in TIME_EMBEDDINGS:
+        raise ConfigError(f"config value planner.time_embedding={cfg.planner.time_embedding!r}: "
+                          f"use one of {', '.join(TIME_EMBEDDINGS)}")
     for key, v in {"planner.ema": cfg.planner.ema, "invdyn.ema": cfg.invdyn.ema}.items():
         if not 0.0 <= v < 1.0:
             raise ConfigError(f"config value {key}={v} must be in [0, 1)")

@@ -1,4 +1,8 @@
-"""Diffusion processes: the planner's continuous VP-SDE with DDIM, the inverse dynamics' DDPM, EMA."""
+"""Diffusion processes: the planner's continuous VP-SDE with its samplers, the inverse dynamics' DDPM, EMA.
+
+Schedules are computed once as Python floats, so the sampling loops issue only tensor work
+(no host syncs, nothing for torch.compile to guard on) and every model call has fixed shapes.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,8 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from mdd.config import SOLVERS
 
 
 class VPSDE:
@@ -26,6 +32,14 @@ class VPSDE:
         alpha = log_alpha.exp()
         return alpha, (1 - alpha**2).clamp_min(1e-12).sqrt()
 
+    def _scalar_alpha_sigma(self, t: float) -> tuple[float, float]:
+        alpha = math.exp(-(t * t * (self.beta_max - self.beta_min) / 4 + t * self.beta_min / 2))
+        return alpha, math.sqrt(max(1.0 - alpha * alpha, 1e-12))
+
+    def time_grid(self, steps: int) -> list[float]:
+        """DV's grid: ``steps`` uniform intervals from t=1 down to t_eps."""
+        return [1.0 - (1.0 - self.t_eps) * i / steps for i in range(steps + 1)]
+
     def loss(self, model: nn.Module, x0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         b = x0.shape[0]
         t = self.t_eps + (1 - self.t_eps) * torch.rand(b, generator=generator, device=x0.device)
@@ -34,67 +48,94 @@ class VPSDE:
         xt = alpha[:, None, None] * x0 + sigma[:, None, None] * noise
         xt[:, 0] = x0[:, 0]
         pred = model(xt, t)
-        return F.mse_loss(pred[:, 1:], noise[:, 1:])
+        return F.mse_loss(pred[:, 1:].float(), noise[:, 1:])
 
     @torch.no_grad()
     def sample(self, model: nn.Module, first: torch.Tensor, horizon: int, steps: int,
-               temperature: float = 1.0, generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDIM (eta = 0) from t=1 to t_eps; ``first`` (B, D) is clamped at token 0 throughout."""
+               temperature: float = 1.0, generator: torch.Generator | None = None,
+               solver: str = "ddim") -> torch.Tensor:
+        """Reverse process from t=1 to t_eps; ``first`` (B, D) is clamped at token 0 throughout.
+
+        ``ddim`` (eta = 0, DV's default) or ``dpm++2m`` (DPM-Solver++ second-order multistep in the
+        data prediction, on the same time grid). The last step reports the clean estimate.
+        """
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown solver {solver!r}: use one of {', '.join(SOLVERS)}")
         b, d = first.shape
         x = temperature * torch.randn((b, horizon, d), generator=generator, device=first.device)
         x[:, 0] = first
-        ts = torch.linspace(1.0, self.t_eps, steps + 1, device=first.device)
-        for i in range(steps):
-            a_now, s_now = self.alpha_sigma(ts[i])
-            eps = model(x, ts[i].expand(b))
+        grid = [self._scalar_alpha_sigma(t) for t in self.time_grid(steps)]
+        lambdas = [math.log(a / s) for a, s in grid]
+        t_now = torch.empty(b, device=first.device)
+        prev_x0, prev_h = None, None
+        for i, t in enumerate(self.time_grid(steps)[:-1]):
+            (a_now, s_now), (a_next, s_next) = grid[i], grid[i + 1]
+            eps = model(x, t_now.fill_(t)).float()
             x0 = (x - s_now * eps) / a_now
             if i == steps - 1:
                 x = x0  # the last step reports the clean estimate
-            else:
-                a_next, s_next = self.alpha_sigma(ts[i + 1])
+            elif solver == "ddim":
                 x = a_next * x0 + s_next * eps
+            else:
+                h = lambdas[i + 1] - lambdas[i]
+                if prev_x0 is None:
+                    d_est = x0  # first step: first order (DPM-Solver++ 1, i.e. DDIM)
+                else:
+                    r = prev_h / h
+                    d_est = (1 + 1 / (2 * r)) * x0 - (1 / (2 * r)) * prev_x0
+                x = (s_next / s_now) * x - a_next * math.expm1(-h) * d_est
+                prev_x0, prev_h = x0, h
             x[:, 0] = first
         return x
 
 
 class DDPM:
-    """Discrete DDPM with a cosine schedule over few steps, for the inverse dynamics' actions."""
+    """DV's discrete diffusion for the inverse dynamics' actions.
 
-    def __init__(self, steps: int = 10, clip: float = 1.0):
+    ``steps`` noise levels at t = linspace(1e-3, 1, steps) of the cosine schedule (sigma from
+    about 0.006 to 1; t clipped at 0.9946 as DV does). Sampling walks DV's index grid
+    linspace(0, steps - 1, sampling_steps + 1) with the DDPM update; the temperature scales
+    only the initial noise; each step's noise prediction is clipped so the implied clean action
+    stays within the bounds, and the result is clipped to them.
+    """
+
+    def __init__(self, steps: int = 10, clip: float = 1.0, t_eps: float = 1e-3, s: float = 0.008):
         self.steps, self.clip = steps, clip
-        s = 0.008
-        f = torch.cos((torch.arange(steps + 1) / steps + s) / (1 + s) * math.pi / 2) ** 2
-        alpha_bar = (f / f[0]).clamp(1e-5, 1.0)
-        self.betas = (1 - alpha_bar[1:] / alpha_bar[:-1]).clamp(1e-5, 0.999)
-        self.alphas = 1 - self.betas
-        self.alpha_bar = torch.cumprod(self.alphas, 0)
+        t = torch.linspace(t_eps, 1.0, steps, dtype=torch.float64)
+        alpha = torch.cos(math.pi / 2 * (t.clamp(0.0, 0.9946) + s) / (1 + s)) / math.cos(math.pi / 2 * s / (1 + s))
+        self.alpha = alpha.float()
+        self.sigma = (1 - alpha**2).sqrt().float()
+        self._alpha, self._sigma = alpha.tolist(), (1 - alpha**2).sqrt().tolist()
 
     def loss(self, model: nn.Module, a0: torch.Tensor, cond: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
         k = torch.randint(self.steps, (a0.shape[0],), generator=generator, device=a0.device)
         noise = torch.randn(a0.shape, generator=generator, device=a0.device)
-        ab = self.alpha_bar.to(a0.device)[k][:, None]
-        ak = ab.sqrt() * a0 + (1 - ab).sqrt() * noise
-        return F.mse_loss(model(ak, k, cond), noise)
+        alpha, sigma = self.alpha.to(a0.device)[k][:, None], self.sigma.to(a0.device)[k][:, None]
+        return F.mse_loss(model(alpha * a0 + sigma * noise, k, cond).float(), noise)
+
+    def sample_grid(self, sampling_steps: int | None = None) -> list[int]:
+        """DV's sampling indices, from the noisiest level down: index i of the update goes grid[i] -> grid[i-1]."""
+        n = sampling_steps or self.steps
+        return [int((self.steps - 1) * j / n) for j in range(n + 1)]
 
     @torch.no_grad()
     def sample(self, model: nn.Module, cond: torch.Tensor, act_dim: int, temperature: float = 0.5,
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        dev = cond.device
-        betas, alphas, ab = self.betas.to(dev), self.alphas.to(dev), self.alpha_bar.to(dev)
-        a = temperature * torch.randn((cond.shape[0], act_dim), generator=generator, device=dev)
-        for k in reversed(range(self.steps)):
-            step = torch.full((cond.shape[0],), k, device=dev, dtype=torch.long)
-            eps = model(a, step, cond)
-            a0 = ((a - (1 - ab[k]).sqrt() * eps) / ab[k].sqrt()).clamp(-self.clip, self.clip)
-            if k == 0:
-                a = a0
-                break
-            ab_prev = ab[k - 1]
-            mean = (ab_prev.sqrt() * betas[k] * a0 + alphas[k].sqrt() * (1 - ab_prev) * a) / (1 - ab[k])
-            var = betas[k] * (1 - ab_prev) / (1 - ab[k])
-            a = mean + temperature * var.sqrt() * torch.randn(a.shape, generator=generator, device=dev)
-        return a
+               generator: torch.Generator | None = None, sampling_steps: int | None = None) -> torch.Tensor:
+        dev, b = cond.device, cond.shape[0]
+        grid = self.sample_grid(sampling_steps)
+        a = temperature * torch.randn((b, act_dim), generator=generator, device=dev)
+        step = torch.empty(b, dtype=torch.long, device=dev)
+        for i in range(len(grid) - 1, 0, -1):
+            al, sg = self._alpha[grid[i]], self._sigma[grid[i]]
+            al_prev, sg_prev = self._alpha[grid[i - 1]], self._sigma[grid[i - 1]]
+            std = sg_prev / sg * math.sqrt(max(1 - (al / al_prev) ** 2, 0.0))
+            eps = model(a, step.fill_(grid[i]), cond).float()
+            eps = torch.clamp(eps, (a - al * self.clip) / sg, (a + al * self.clip) / sg)
+            a = (al_prev / al) * (a - sg * eps) + math.sqrt(max(sg_prev**2 - std**2, 0.0) + 1e-8) * eps
+            if i > 1:
+                a = a + std * torch.randn(a.shape, generator=generator, device=dev)
+        return a.clamp(-self.clip, self.clip)
 
 
 class EMA:
@@ -102,19 +143,20 @@ class EMA:
 
     The decay ramps as min(decay, (1 + n) / (10 + n)) so short runs are not dominated by the
     random initialization; at paper scale (1M steps) it reaches DV's 0.9999 after ~100k steps.
+    One foreach lerp updates every parameter at once.
     """
 
     def __init__(self, model: nn.Module, decay: float):
         self.decay = decay
         self.model = copy.deepcopy(model).requires_grad_(False)
         self.updates = 0
+        self._ema_params = list(self.model.parameters())
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         self.updates += 1
         d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        for ema_p, p in zip(self.model.parameters(), model.parameters()):
-            ema_p.lerp_(p, 1 - d)
+        torch._foreach_lerp_(self._ema_params, [p.detach() for p in model.parameters()], 1 - d)
 
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "updates": self.updates}

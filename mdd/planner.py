@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from mdd import accel
 from mdd.agent import Agent
-from mdd.data.windows import Normalizer
-from mdd.data.windows import inverse_dynamics_features
+from mdd.data.windows import Normalizer, inverse_dynamics_features
 
 
 def select_best(plans: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
@@ -17,7 +17,13 @@ def select_best(plans: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
 
 
 class MCSSPlanner:
-    """A batched policy: observations (n, obs_dim) -> actions (n, act_dim), replanning every call."""
+    """A batched policy: observations (n, obs_dim) -> actions (n, act_dim), replanning every call.
+
+    The networks run in ``plan.precision`` and, with ``plan.compile``, through torch.compile
+    with frozen weights. A batch smaller than the largest one seen so far is padded to it, so
+    the compiled graphs keep one shape for a whole evaluation (no recompiles at the last,
+    partial batch of episodes).
+    """
 
     def __init__(self, agent: Agent, normalizer: Normalizer, rebase_dims: tuple[int, ...] = (),
                  seed: int = 0, device: str = "cpu"):
@@ -26,8 +32,15 @@ class MCSSPlanner:
         self.norm.state_mean = self.norm.state_mean.to(self.device)
         self.norm.state_std = self.norm.state_std.to(self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        for model in (agent.planner_ema.model, agent.critic, agent.invdyn_ema.model):
+        cfg = agent.cfg.plan
+        self.dtype = accel.compute_dtype(cfg.precision, self.device)
+        accel.configure_backends(self.device)
+        nets = (agent.planner_ema.model, agent.critic, agent.invdyn_ema.model)
+        for model in nets:
             model.eval()
+        self.denoiser, self.critic, self.invdyn = (accel.Compiled(m, cfg.compile, self.device, inference=True)
+                                                   for m in nets)
+        self.batch = 0
 
     @torch.no_grad()
     def plan(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -35,19 +48,26 @@ class MCSSPlanner:
         cfg = self.agent.cfg.plan
         n, d = obs.shape
         first = self.norm.normalize(obs).repeat_interleave(cfg.candidates, dim=0)
-        plans = self.agent.sde.sample(self.agent.planner_ema.model, first, self.agent.schedule.horizon,
-                                      cfg.sampling_steps, cfg.temperature, self.generator)
-        values = self.agent.critic(plans).view(n, cfg.candidates)
+        with accel.autocast(self.dtype, self.device):
+            plans = self.agent.sde.sample(self.denoiser, first, self.agent.schedule.horizon,
+                                          cfg.sampling_steps, cfg.temperature, self.generator, cfg.solver)
+            values = self.critic(plans).float().view(n, cfg.candidates)
         return select_best(plans.view(n, cfg.candidates, -1, d), values), values
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[0]
+        self.batch = max(self.batch, n)
+        if n < self.batch:
+            obs = torch.cat([obs, obs[:1].expand(self.batch - n, -1)])
         chosen, _ = self.plan(obs)
         target = self.norm.denormalize(chosen[:, 1])
         cond = inverse_dynamics_features(obs, target, self.norm.state_mean, self.norm.state_std, self.rebase_dims)
         inv = self.agent.cfg.invdyn
-        return self.agent.ddpm.sample(self.agent.invdyn_ema.model, cond, self.agent.act_dim,
-                                      inv.temperature, self.generator)
+        with accel.autocast(self.dtype, self.device):
+            actions = self.agent.ddpm.sample(self.invdyn, cond, self.agent.act_dim, inv.temperature,
+                                             self.generator, inv.sampling_steps)
+        return actions[:n]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from torch.optim.lr_scheduler import CosineAnnealingLR
+from torch.optim.lr_scheduler import CosineAnnealingLR, LambdaLR
 from tqdm.auto import tqdm
 
-from mdd import checkpoint, tracking
+from mdd import accel, checkpoint, tracking
 from mdd.agent import Agent
 from mdd.config import Config
 from mdd.data.storage import Dataset
@@ -45,20 +45,40 @@ def _set_threads(cfg: Config) -> None:
         torch.set_num_threads(cfg.train.threads)
 
 
+def _adam(params, lr: float, device: str) -> torch.optim.Adam:
+    """Fused Adam where this torch has it for the device (one kernel for all parameters), else foreach."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
 class Trainer:
+    """One iteration = one Adam step on each network, in ``train.precision``, networks compiled
+    with ``train.compile``. Losses stay on the device; ``train_step`` returns them as 0-d tensors
+    and nothing in an iteration waits on the host."""
+
     def __init__(self, task: Task, schedule: Schedule, cfg: Config, dataset: Dataset):
         self.task, self.schedule, self.cfg = task, schedule, cfg
         _set_threads(cfg)
         torch.manual_seed(cfg.train.seed)
         dev = cfg.train.device
+        accel.configure_backends(dev)
+        self.dtype = accel.compute_dtype(cfg.train.precision, dev)
         self.windows = WindowDataset(dataset, schedule, task.value, task.rebase_dims, device=dev)
         self.agent = Agent(cfg, schedule, dataset.obs_dim, dataset.act_dim, device=dev)
+        a = self.agent
+        self.planner_fn, self.critic_fn, self.invdyn_fn = (accel.Compiled(m, cfg.train.compile, dev)
+                                                           for m in (a.planner, a.critic, a.invdyn))
         steps = cfg.train.steps
-        self.opt_planner = torch.optim.Adam(self.agent.planner.parameters(), lr=cfg.planner.lr)
-        self.opt_critic = torch.optim.Adam(self.agent.critic.parameters(), lr=cfg.critic.lr)
-        self.opt_invdyn = torch.optim.Adam(self.agent.invdyn.parameters(), lr=cfg.invdyn.lr)
+        self.critic_steps = min(cfg.critic.steps or steps, steps)
+        self.opt_planner = _adam(a.planner.parameters(), cfg.planner.lr, dev)
+        self.opt_critic = _adam(a.critic.parameters(), cfg.critic.lr, dev)
+        self.opt_invdyn = _adam(a.invdyn.parameters(), cfg.invdyn.lr, dev)
         self.sched_planner = CosineAnnealingLR(self.opt_planner, T_max=steps)
         self.sched_invdyn = CosineAnnealingLR(self.opt_invdyn, T_max=steps)
+        self.sched_critic = (CosineAnnealingLR(self.opt_critic, T_max=steps) if cfg.critic.lr_schedule == "cosine"
+                             else LambdaLR(self.opt_critic, lambda _: 1.0))
         self.generator = torch.Generator(device=dev).manual_seed(cfg.train.seed)
         self.step = 0
 
@@ -66,34 +86,43 @@ class Trainer:
     def normalizer(self) -> Normalizer:
         return self.windows.normalizer
 
-    def train_step(self) -> dict[str, float]:
+    def train_step(self) -> dict[str, torch.Tensor]:
         a, g = self.agent, self.generator
+        dev = self.cfg.train.device
         starts = self.windows.sample_starts(self.cfg.train.batch_size, g)
         plans, values = self.windows.planner_batch(starts)
         cond, actions = self.windows.inverse_dynamics_batch(starts)
+        out = {}
 
-        loss_planner = a.sde.loss(a.planner, plans, g)
+        with accel.autocast(self.dtype, dev):
+            loss_planner = a.sde.loss(self.planner_fn, plans, g)
         self.opt_planner.zero_grad(set_to_none=True)
         loss_planner.backward()
         self.opt_planner.step()
         self.sched_planner.step()
         a.planner_ema.update(a.planner)
+        out["loss/planner"] = loss_planner.detach()
 
-        loss_critic = F.mse_loss(a.critic(plans), values)
-        self.opt_critic.zero_grad(set_to_none=True)
-        loss_critic.backward()
-        self.opt_critic.step()
+        if self.step < self.critic_steps:
+            with accel.autocast(self.dtype, dev):
+                loss_critic = F.mse_loss(self.critic_fn(plans).float(), values)
+            self.opt_critic.zero_grad(set_to_none=True)
+            loss_critic.backward()
+            self.opt_critic.step()
+            self.sched_critic.step()
+            out["loss/critic"] = loss_critic.detach()
 
-        loss_invdyn = a.ddpm.loss(a.invdyn, actions, cond, g)
+        with accel.autocast(self.dtype, dev):
+            loss_invdyn = a.ddpm.loss(self.invdyn_fn, actions, cond, g)
         self.opt_invdyn.zero_grad(set_to_none=True)
         loss_invdyn.backward()
         self.opt_invdyn.step()
         self.sched_invdyn.step()
         a.invdyn_ema.update(a.invdyn)
+        out["loss/invdyn"] = loss_invdyn.detach()
 
         self.step += 1
-        return {"loss/planner": loss_planner.item(), "loss/critic": loss_critic.item(),
-                "loss/invdyn": loss_invdyn.item()}
+        return out
 
     def state_dict(self, extra: dict) -> dict:
         return {
@@ -101,7 +130,8 @@ class Trainer:
             "step": self.step, "agent": self.agent.state_dict(), "normalizer": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.normalizer.state_dict().items()},
             "optim": {"planner": self.opt_planner.state_dict(), "critic": self.opt_critic.state_dict(),
                       "invdyn": self.opt_invdyn.state_dict()},
-            "lr_sched": {"planner": self.sched_planner.state_dict(), "invdyn": self.sched_invdyn.state_dict()},
+            "lr_sched": {"planner": self.sched_planner.state_dict(), "critic": self.sched_critic.state_dict(),
+                         "invdyn": self.sched_invdyn.state_dict()},
             "rng": self.generator.get_state(), **extra,
         }
 
@@ -111,6 +141,7 @@ class Trainer:
         self.opt_critic.load_state_dict(state["optim"]["critic"])
         self.opt_invdyn.load_state_dict(state["optim"]["invdyn"])
         self.sched_planner.load_state_dict(state["lr_sched"]["planner"])
+        self.sched_critic.load_state_dict(state["lr_sched"]["critic"])
         self.sched_invdyn.load_state_dict(state["lr_sched"]["invdyn"])
         self.generator.set_state(state["rng"])
         self.step = int(state["step"])
@@ -177,19 +208,18 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
             tracker.metrics(trainer.agent.parameter_counts(), step=0)
         bar = tqdm(total=total, initial=trainer.step, desc=f"train {task.name} {schedule}",
                    disable=not progress, mininterval=1.0)
-        sums: dict[str, float] = {}
-        count = 0
+        sums: dict[str, torch.Tensor] = {}
+        counts: dict[str, int] = {}
         while trainer.step < last:
-            out = trainer.train_step()
-            for k, v in out.items():
-                sums[k] = sums.get(k, 0.0) + v
-            count += 1
+            for k, v in trainer.train_step().items():
+                sums[k] = sums[k] + v if k in sums else v
+                counts[k] = counts.get(k, 0) + 1
             bar.update(1)
             if trainer.step % cfg.train.log_every == 0 or trainer.step == last:
-                losses = {k: v / count for k, v in sums.items()}
+                losses = {k: v.item() / counts[k] for k, v in sums.items()}  # the one host sync per interval
                 tracker.metrics(losses | {"lr/planner": trainer.sched_planner.get_last_lr()[0]}, step=trainer.step)
                 bar.set_postfix({k.split("/")[1]: f"{v:.3f}" for k, v in losses.items()})
-                sums, count = {}, 0
+                sums, counts = {}, {}
             if trainer.step % cfg.train.checkpoint_every == 0 or trainer.step == last:
                 checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "",
                                                     "dataset": dataset_source}), ckpt_path)

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -82,3 +84,21 @@ def test_a_run_dir_is_never_silently_overwritten_or_resumed_with_another_schedul
     with pytest.raises(CheckpointError, match="task maze2d-umaze, not maze2d-medium"):
         train(get_task("maze2d-medium"), task.dv_schedule, cfg, ds, tmp_path / "run", resume=True,
               progress=False, track=False)
+
+
+def test_the_critic_stops_after_its_steps_on_a_cosine_schedule(tmp_path, umaze_dataset_path):
+    from mdd.train import Trainer
+
+    task = get_task("maze2d-umaze")
+    cfg = resolve("smoke", overrides={"train.steps": 6, "critic.steps": 3, "critic.lr_schedule": "cosine"})
+    trainer = Trainer(task, Schedule.parse("2x10,4x21"), cfg, storage.load(umaze_dataset_path))
+    seen = []
+    for _ in range(6):
+        out = trainer.train_step()
+        seen.append("loss/critic" in out)
+        if trainer.step == 3:
+            frozen = {k: v.clone() for k, v in trainer.agent.critic.state_dict().items()}
+    assert seen == [True, True, True, False, False, False]
+    _assert_same(frozen, trainer.agent.critic.state_dict())
+    lr0 = cfg.critic.lr
+    assert trainer.sched_critic.get_last_lr()[0] == pytest.approx(lr0 * (1 + math.cos(math.pi * 3 / 6)) / 2)

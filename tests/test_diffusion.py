@@ -68,14 +68,28 @@ def test_vp_marginals_are_variance_preserving():
 
 
 def test_ddpm_actions_are_clipped_and_shaped():
-    class Zero(torch.nn.Module):
+    class Huge(torch.nn.Module):
         def forward(self, a, k, cond):
-            return torch.zeros_like(a)
+            return torch.full_like(a, 1e3)  # would throw the action far out without DV's clipping
 
     ddpm = DDPM(steps=10)
-    assert ddpm.alpha_bar[-1] < 0.01
-    a = ddpm.sample(Zero(), torch.zeros(16, 4), act_dim=2, temperature=0.5, generator=torch.Generator().manual_seed(0))
-    assert a.shape == (16, 2) and a.abs().max() <= 1.0
+    a = ddpm.sample(Huge(), torch.zeros(16, 4), act_dim=2, temperature=0.5, generator=torch.Generator().manual_seed(0))
+    assert a.shape == (16, 2) and a.abs().max() <= 1.0 and torch.isfinite(a).all()
+
+
+def test_sampler_solvers_agree_on_a_model_that_knows_the_answer():
+    """A denoiser that predicts the exact noise of a fixed clean plan: every solver lands on it."""
+    sde, target = VPSDE(), torch.randn(1, 6, 2)
+
+    class Oracle(torch.nn.Module):
+        def forward(self, x, t):
+            alpha, sigma = sde.alpha_sigma(t)
+            return (x - alpha[:, None, None] * target) / sigma[:, None, None]
+
+    first = target[:, 0]
+    for solver in ("ddim", "dpm++2m"):
+        out = sde.sample(Oracle(), first, 6, 5, generator=torch.Generator().manual_seed(0), solver=solver)
+        torch.testing.assert_close(out, target, atol=1e-4, rtol=1e-4)
 
 
 def test_ema_warms_up_then_tracks():

@@ -30,3 +30,5 @@ def test_offset_time_embedding_sees_the_real_spacing():
     assert torch.equal(by_index.pos, uniform.pos)  # for K=1 the index is the offset
     assert not torch.equal(by_offset.pos, by_index.pos)
     assert torch.equal(by_offset.pos[:3], by_index.pos[:3])
+    dv = HorizonCritic(3, offsets, d_model=32, depth=1, time_embedding="dv")
+    assert torch.count_nonzero(dv.pos[:, 1:16]) == 0  # one frequency survives DV's integer cast

@@ -22,5 +22,5 @@ class InverseDynamicsMLP(nn.Module):
         self.body = nn.Sequential(*body, nn.Linear(hidden, act_dim))
 
     def forward(self, noisy_action: torch.Tensor, step: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        emb = self.step_mlp(sinusoidal(step, self.emb_dim))
+        emb = self.step_mlp(sinusoidal(step, self.emb_dim, integer_frequencies=True))  # as DV's code computes it
         return self.body(torch.cat([noisy_action, emb, cond], dim=-1))

@@ -1,0 +1,128 @@
+"""How the core runs fast: the compute precision (bf16 autocast) and torch.compile, chosen from config.
+
+Master weights, optimizer state, losses and EMA stay fp32 whatever the precision: autocast
+runs the matmuls (and attention) in bf16 and keeps norms and reductions in fp32.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import os
+from typing import Callable
+
+import torch
+import torch.nn as nn
+
+from mdd.config import PRECISIONS
+from mdd.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_bf16_units() -> bool:
+    """AMX-bf16 or AVX-512-bf16: where bf16 matmuls beat fp32 by 2-5x (Linux /proc/cpuinfo flags)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"amx_bf16", "avx512_bf16"})
+    except OSError:
+        pass
+    return False
+
+
+def compute_dtype(precision: str, device: str | torch.device) -> torch.dtype | None:
+    """The autocast dtype for ``precision`` on ``device``; None means plain fp32."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"precision {precision!r}: use one of {', '.join(PRECISIONS)}")
+    kind = torch.device(device).type
+    if precision == "fp32":
+        return None
+    if precision == "bf16":
+        return torch.bfloat16
+    if kind == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    return torch.bfloat16 if kind == "cpu" and cpu_has_bf16_units() else None
+
+
+def autocast(dtype: torch.dtype | None, device: str | torch.device) -> contextlib.AbstractContextManager:
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=dtype)
+
+
+def configure_backends(device: str | torch.device) -> None:
+    """TF32 matmuls on CUDA (fp32 paths only; bf16 paths are unaffected)."""
+    if torch.device(device).type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+
+
+def _can_compile() -> bool:
+    if os.environ.get("MDD_NO_COMPILE"):
+        return False
+    try:
+        import torch._dynamo  # noqa: F401
+    except Exception:  # a torch build without dynamo
+        return False
+    return True
+
+
+class Compiled:
+    """``module``'s forward through torch.compile, falling back to eager if inductor cannot build.
+
+    The fallback is taken once, with a warning, on the first call that fails to compile (a
+    missing C compiler, an unsupported platform); the module and its weights are untouched, so
+    checkpoints never see the compiled wrapper.
+    """
+
+    def __init__(self, module: nn.Module, enabled: bool, device: str | torch.device, inference: bool = False):
+        self.module = module
+        self.compiled: Callable | None = None
+        self.config: dict = {}
+        kind = torch.device(device).type
+        if enabled and _can_compile():
+            if inference and kind == "cpu":
+                # Fold the weights into the graph (and the bf16 casts with them, and prepack them
+                # for oneDNN): an evaluation's networks never change. Compilation happens at the
+                # first call, so the option is patched around the calls rather than passed here.
+                self.config = {"freezing": True}
+            mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
+            self.compiled = torch.compile(module, dynamic=False, mode=mode)
+
+    @property
+    def is_compiled(self) -> bool:
+        return self.compiled is not None
+
+    def __call__(self, *args):
+        if self.compiled is not None:
+            try:
+                with _inductor_config(self.config):
+                    return self.compiled(*args)
+            except Exception as exc:  # inductor failed to build: run eagerly from now on
+                if not _is_compile_failure(exc):
+                    raise
+                log.warning("torch.compile failed (%s): running %s eagerly", exc.__class__.__name__,
+                            type(self.module).__name__)
+                self.compiled = None
+        return self.module(*args)
+
+
+def _inductor_config(options: dict) -> contextlib.AbstractContextManager:
+    if not options:
+        return contextlib.nullcontext()
+    import torch._inductor.config
+
+    return torch._inductor.config.patch(options)
+
+
+def _is_compile_failure(exc: Exception) -> bool:
+    try:
+        from torch._dynamo.exc import BackendCompilerFailed, TorchRuntimeError, Unsupported
+    except Exception:
+        return False
+    return isinstance(exc, (BackendCompilerFailed, Unsupported, TorchRuntimeError)) or "inductor" in repr(exc).lower()

@@ -1,0 +1,80 @@
+"""Precision and compilation: configuration, agreement with the eager fp32 path, clean fallback."""
+
+import pytest
+import torch
+
+from mdd import accel
+from mdd.config import resolve
+from mdd.errors import ConfigError
+from mdd.models import DiTPlanner
+from mdd.schedule import Schedule
+
+
+def test_precision_resolution(monkeypatch):
+    assert accel.compute_dtype("fp32", "cpu") is None
+    assert accel.compute_dtype("bf16", "cpu") is torch.bfloat16
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: True)
+    assert accel.compute_dtype("auto", "cpu") is torch.bfloat16
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: False)
+    assert accel.compute_dtype("auto", "cpu") is None
+    with pytest.raises(ConfigError):
+        accel.compute_dtype("fp16", "cpu")
+    with pytest.raises(ConfigError, match="train.precision"):
+        resolve("smoke", overrides={"train.precision": "half"})
+    with pytest.raises(ConfigError, match="plan.solver"):
+        resolve("smoke", overrides={"plan.solver": "euler"})
+
+
+def _tiny_planner():
+    torch.manual_seed(0)
+    model = DiTPlanner(3, torch.as_tensor(Schedule.parse("2x5").offsets), d_model=32, depth=1, cond_dim=16)
+    for p in model.parameters():  # adaLN-Zero starts at zero output: give every layer weight
+        torch.nn.init.normal_(p, std=0.1)
+    return model
+
+
+def test_compiled_networks_match_eager_in_training_and_inference():
+    model = _tiny_planner()
+    x, t = torch.randn(4, 6, 3), torch.rand(4)
+    train_fn = accel.Compiled(model, enabled=True, device="cpu")
+    assert train_fn.is_compiled
+    out = train_fn(x, t)
+    out.square().mean().backward()
+    grads = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    reference = model(x, t)
+    reference.square().mean().backward()
+    torch.testing.assert_close(out, reference, atol=1e-5, rtol=1e-4)
+    for g, p in zip(grads, model.parameters()):
+        torch.testing.assert_close(g, p.grad, atol=1e-5, rtol=1e-4)
+
+    frozen = accel.Compiled(model.eval(), enabled=True, device="cpu", inference=True)
+    with torch.no_grad():
+        torch.testing.assert_close(frozen(x, t), model(x, t), atol=1e-5, rtol=1e-4)
+        reference = model(x, t)
+        with accel.autocast(torch.bfloat16, "cpu"):  # bf16 compute, close to fp32
+            torch.testing.assert_close(frozen(x, t).float(), reference, atol=0.05, rtol=0.05)
+
+
+def test_a_failing_compiler_falls_back_to_eager_once(monkeypatch, caplog):
+    from torch._dynamo.exc import BackendCompilerFailed
+
+    calls = []
+
+    def broken(*args, **kwargs):
+        calls.append(1)
+        raise BackendCompilerFailed("inductor", RuntimeError("no C compiler"), None)
+
+    model = _tiny_planner()
+    fn = accel.Compiled(model, enabled=True, device="cpu")
+    fn.compiled = broken
+    x, t = torch.randn(2, 6, 3), torch.rand(2)
+    torch.testing.assert_close(fn(x, t), model(x, t))
+    assert not fn.is_compiled and "running DiTPlanner eagerly" in caplog.text
+    fn(x, t)
+    assert len(calls) == 1  # never retried
+
+
+def test_compile_can_be_switched_off():
+    assert not accel.Compiled(_tiny_planner(), enabled=False, device="cpu").is_compiled
+    assert resolve("paper").train.compile and not resolve("smoke").train.compile
