@@ -82,6 +82,7 @@ class PlanConfig:
 @dataclass
 class DataConfig:
     size: int = 0  # size of a generated default dataset; 0 = the task's default (D4RL-like)
+    state: str = ""  # the task's state view the planner sees ("" = the task's default; Kitchen: positions, full)
 
 
 @dataclass

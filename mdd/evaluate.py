@@ -61,9 +61,10 @@ def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | No
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
     schedule = Schedule.parse(state["schedule"])
-    agent = Agent(cfg, schedule, task.obs_dim, task.act_dim, device=device)
+    agent = Agent(cfg, schedule, task.state_dim(cfg.data.state), task.act_dim, device=device)
     agent.load_state_dict(state["agent"])
-    planner = MCSSPlanner(agent, Normalizer.from_state(state["normalizer"]), task.rebase_dims, seed, device)
+    planner = MCSSPlanner(agent, Normalizer.from_state(state["normalizer"]), task.rebase_dims, seed, device,
+                          state_dims=task.state_dims(cfg.data.state))
     return planner, state
 
 

@@ -26,8 +26,9 @@ class MCSSPlanner:
     """
 
     def __init__(self, agent: Agent, normalizer: Normalizer, rebase_dims: tuple[int, ...] = (),
-                 seed: int = 0, device: str = "cpu"):
+                 seed: int = 0, device: str = "cpu", state_dims: tuple[int, ...] | None = None):
         self.agent, self.norm, self.rebase_dims = agent, normalizer, tuple(rebase_dims)
+        self.state_dims = None if state_dims is None else list(state_dims)  # the task's view of an observation
         self.device = torch.device(device)
         self.norm.state_mean = self.norm.state_mean.to(self.device)
         self.norm.state_std = self.norm.state_std.to(self.device)
@@ -71,4 +72,6 @@ class MCSSPlanner:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
+        if self.state_dims is not None:
+            obs_t = obs_t[:, self.state_dims]
         return self.act(obs_t).cpu().numpy()

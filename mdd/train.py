@@ -65,6 +65,7 @@ class Trainer:
         dev = cfg.train.device
         accel.configure_backends(dev)
         self.dtype = accel.compute_dtype(cfg.train.precision, dev)
+        dataset = dataset.with_state(task.state_dims(cfg.data.state))
         self.windows = WindowDataset(dataset, schedule, task.value, task.rebase_dims, device=dev)
         self.agent = Agent(cfg, schedule, dataset.obs_dim, dataset.act_dim, device=dev)
         a = self.agent
@@ -91,7 +92,7 @@ class Trainer:
         dev = self.cfg.train.device
         starts = self.windows.sample_starts(self.cfg.train.batch_size, g)
         plans, values = self.windows.planner_batch(starts)
-        cond, actions = self.windows.inverse_dynamics_batch(starts)
+        cond, actions = self.windows.inverse_dynamics_batch(self.windows.sample_policy_starts(self.cfg.train.batch_size, g))
         out = {}
 
         with accel.autocast(self.dtype, dev):

@@ -1,4 +1,5 @@
 import numpy as np
+import torch
 import pytest
 
 from mdd.cli import data_main, eval_main, train_main
@@ -105,3 +106,28 @@ def test_train_and_evaluate_end_to_end(tmp_path, capsys):
                        "--out", str(run), "--no-mlflow", "--quiet"]) == 0
     assert eval_main([str(run), "--episodes", "1", "--no-mlflow", "--quiet"]) == 0
     assert "kitchen-partial 4x10,6x21: normalized" in capsys.readouterr().out
+
+
+def test_the_planner_sees_dvs_positions_by_default_and_the_full_59_as_an_option(tmp_path):
+    from mdd.config import resolve
+    from mdd.evaluate import load_planner
+    from mdd.schedule import Schedule
+    from mdd.train import train
+
+    task = get_task("kitchen-partial")
+    positions = task.state_dims()
+    assert len(positions) == 30 and positions[:9] == tuple(range(9)) and positions[9:] == tuple(range(18, 39))
+    ds = task.generate_dataset(2, seed=5, progress=False)
+    assert ds.obs_dim == 59  # stored data keep every value
+    for view, dim in (("", 30), ("full", 59)):
+        cfg = resolve("smoke", overrides={"train.steps": 2, "data.state": view})
+        run = tmp_path / (view or "default")
+        train(task, Schedule.parse("4x31"), cfg, ds, run, progress=False, track=False)
+        planner, _ = load_planner(run)
+        assert planner.agent.obs_dim == dim
+        seen = []
+        planner.act = lambda obs: (seen.append(obs.shape), torch.zeros(len(obs), 9))[1]
+        planner(np.zeros((3, 59), np.float32))  # the env's observation, projected the same way
+        assert seen == [(3, dim)]
+    with pytest.raises(MddError, match="no state view 'velocities'"):
+        task.state_dims("velocities")

@@ -114,3 +114,33 @@ def test_near_constant_dims_are_not_blown_up():
     assert float(w.state_std[1]) == pytest.approx(MIN_STATE_STD)
     nudged = torch.tensor([[0.0, 3.001]])
     assert abs(float(w.normalize(nudged)[0, 1])) < 1.0  # a 1 mm nudge stays in distribution
+
+
+def test_inverse_dynamics_trains_on_dvs_policy_data_not_only_the_planners_paths():
+    from dataclasses import replace
+
+    from mdd.data.windows import policy_segments
+
+    ds = goal_dataset()  # goals at 3 and 9; planner paths [0, 4) and [5, 10)
+    paths = policy_segments(ds, GOAL, span=2)
+    assert [x.tolist() for x in paths] == [[0, 5], [4, 10], [4, 10]]
+    # Maze2D: the whole stream in max_path_length (5) blocks, goals or not.
+    blocks = WindowDataset(ds, Schedule.parse("2x2"), replace(GOAL, policy_data="blocks"))
+    assert blocks.policy_starts.tolist() == list(range(12))
+    assert blocks.policy_last.tolist() == [4] * 5 + [9] * 5 + [11] * 2
+    cond, _ = blocks.inverse_dynamics_batch(torch.tensor([3, 4, 10]))
+    # The second state stays in the block: 3 -> 5 would cross into the next block, so 4; 10 -> 11.
+    nxt = cond[:, 2] * float(blocks.std[0]) + float(blocks.mean[0])
+    np.testing.assert_allclose(nxt.numpy(), [4, 4, 11], atol=1e-5)
+
+    # AntMaze: an episode up to its first goal step; a failed episode's starts whose plan fits.
+    rewards = np.zeros(12)
+    rewards[[3, 4]] = 1
+    timeouts = np.zeros(12, bool)
+    timeouts[[5, 11]] = True
+    ant = make_dataset(12, rewards=rewards, timeouts=timeouts)
+    spec = ValueSpec(mode="goal", max_path_length=6, policy_data="reached+failed-starts")
+    assert [x.tolist() for x in policy_segments(ant, spec, span=2)] == [[0, 6], [4, 12], [4, 10]]
+    w = WindowDataset(ant, Schedule.parse("1,1"), spec)
+    assert w.policy_starts.tolist() == [0, 1, 2, 3, 6, 7, 8, 9]
+    assert w.valid_starts.tolist() == [0, 1, 2, 3, 4]  # the planner still sees only goal-reaching paths

@@ -12,6 +12,7 @@ Root attributes (metadata):
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -38,6 +39,12 @@ class Dataset:
     timeouts: np.ndarray
     infos: dict[str, np.ndarray] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+
+    def with_state(self, dims: tuple[int, ...] | None) -> "Dataset":
+        """The same steps with observations restricted to ``dims`` (None: unchanged)."""
+        if dims is None:
+            return self
+        return dataclasses.replace(self, observations=self.observations[:, list(dims)])
 
     def __len__(self) -> int:
         return len(self.observations)

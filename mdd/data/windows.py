@@ -64,6 +64,11 @@ class ValueSpec:
     mode: str
     discount: float = 1.0
     max_path_length: int = 1000
+    # Which steps train the inverse dynamics (DV builds a separate policy dataset):
+    # "paths": the planner's paths; "blocks": the whole stream cut into max_path_length blocks
+    # (DV's Maze2D); "reached+failed-starts": each episode up to its first goal step, and for an
+    # episode that never reaches the goal, the starts whose whole plan fits in it (DV's AntMaze).
+    policy_data: str = "paths"
 
 
 def path_bounds(ds: Dataset, spec: ValueSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -85,6 +90,40 @@ def path_bounds(ds: Dataset, spec: ValueSpec) -> tuple[np.ndarray, np.ndarray]:
         if len(starts) == 0:
             raise DatasetError("dataset never reaches the goal (no reward >= 1): no value targets can be built")
     return starts, stops
+
+
+POLICY_DATA = ("paths", "blocks", "reached+failed-starts")
+
+
+def policy_segments(ds: Dataset, spec: ValueSpec, span: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segments that train the inverse dynamics: (starts, stops, start_limits), stops exclusive.
+
+    A pair (s_t, s_{t+K_1}) takes t from [start, start_limit) and its second state from the
+    same segment (the segment's last state repeats past its end).
+    """
+    if spec.policy_data not in POLICY_DATA:
+        raise DatasetError(f"unknown policy data {spec.policy_data!r}: use one of {', '.join(POLICY_DATA)}")
+    n = len(ds)
+    if spec.policy_data == "paths":
+        starts, stops = path_bounds(ds, spec)
+        return starts, stops, stops
+    if spec.policy_data == "blocks":
+        starts = np.arange(0, n, spec.max_path_length)
+        stops = np.minimum(starts + spec.max_path_length, n)
+        return starts, stops, stops
+    ends = (ds.terminals | ds.timeouts).copy()
+    ends[-1] = True
+    ep_stops = np.flatnonzero(ends) + 1
+    ep_starts = np.concatenate([[0], ep_stops[:-1]])
+    goal = ds.rewards >= 1.0
+    starts, stops, limits = [], [], []
+    for a, b in zip(ep_starts, ep_stops):
+        reached = np.flatnonzero(goal[a:b])
+        if len(reached):
+            starts.append(a), stops.append(a + reached[0] + 1), limits.append(a + reached[0] + 1)
+        elif b - a > span:
+            starts.append(a), stops.append(b), limits.append(b - span)
+    return np.asarray(starts, np.int64), np.asarray(stops, np.int64), np.asarray(limits, np.int64)
 
 
 def monte_carlo_values(ds: Dataset, spec: ValueSpec, starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
@@ -142,6 +181,16 @@ class WindowDataset:
         self.valid_starts = t(valid, torch.long)
         self.values = t(normalized)
         self.offsets = t(schedule.offsets, torch.long)
+        p_starts, p_stops, p_limits = policy_segments(ds, spec, schedule.span)
+        if len(p_starts) == 0:
+            raise DatasetError("no steps to train the inverse dynamics on")
+        policy_last = np.zeros(len(ds), dtype=np.int64)
+        policy_steps = []
+        for a, b, limit in zip(p_starts, p_stops, p_limits):
+            policy_last[a:b] = b - 1
+            policy_steps.append(np.arange(a, limit))
+        self.policy_starts = t(np.concatenate(policy_steps), torch.long)
+        self.policy_last = t(policy_last, torch.long)
         self.normalizer = Normalizer(t(self.state_mean), t(self.state_std), self.value_min, self.value_max)
         self.mean, self.std = self.normalizer.state_mean, self.normalizer.state_std
 
@@ -172,12 +221,16 @@ class WindowDataset:
         """Normalized windows (B, H, D) and their normalized values (B,)."""
         return self.normalize(self.windows(starts)), self.values[starts]
 
+    def sample_policy_starts(self, batch: int, generator: torch.Generator) -> torch.Tensor:
+        """Steps t for inverse dynamics pairs, from the policy segments (``ValueSpec.policy_data``)."""
+        pick = torch.randint(len(self.policy_starts), (batch,), generator=generator, device=self.device)
+        return self.policy_starts[pick]
+
     def inverse_dynamics_batch(self, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Condition features from (s_t, s_{t+K_1}) and the action a_t."""
-        nxt = torch.minimum(starts + self.schedule.first_jump, self.last_index[starts])
+        """Condition features from (s_t, s_{t+K_1}) and the action a_t, for policy steps t."""
+        nxt = torch.minimum(starts + self.schedule.first_jump, self.policy_last[starts])
         cond = inverse_dynamics_features(self.obs[starts], self.obs[nxt], self.mean, self.std, self.rebase_dims)
         return cond, self.actions[starts]
-
 
 
 def inverse_dynamics_features(s_t: torch.Tensor, s_next: torch.Tensor, mean: torch.Tensor,

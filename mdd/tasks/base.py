@@ -13,6 +13,7 @@ from tqdm.auto import tqdm
 
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
+from mdd.errors import ConfigError
 from mdd.paths import data_dir
 from mdd.schedule import Schedule
 
@@ -67,6 +68,20 @@ class Task(ABC):
     benchmark: bool = True  # part of the domain's sweeps and tables (False: a dataset-only task)
     # Per-profile config overrides (e.g. {"paper": {"plan.candidates": 150}}).
     profile_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # What the planner sees of a stored observation: named views (observation indices; None =
+    # every dim), chosen by ``data.state`` ("" = ``default_state``). Stored data keep every dim.
+    state_views: dict[str, tuple[int, ...] | None] = field(default_factory=lambda: {"full": None})
+    default_state: str = "full"
+
+    def state_dims(self, view: str = "") -> tuple[int, ...] | None:
+        name = view or self.default_state
+        if name not in self.state_views:
+            raise ConfigError(f"task {self.name} has no state view {name!r}: use one of {', '.join(self.state_views)}")
+        return self.state_views[name]
+
+    def state_dim(self, view: str = "") -> int:
+        dims = self.state_dims(view)
+        return self.obs_dim if dims is None else len(dims)
 
     @property
     def dv_schedule(self) -> Schedule:

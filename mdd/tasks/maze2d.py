@@ -154,7 +154,7 @@ for _maze, _goal, _env, _steps in (
         # The stream is continuing, so a plan may reach past the evaluation episode (DV's
         # 15x31 spans 465 steps on the 300-step UMaze); the longest maze episode bounds it.
         max_span=800,
-        value=ValueSpec(mode="goal", discount=1.0, max_path_length=_steps),
+        value=ValueSpec(mode="goal", discount=1.0, max_path_length=_steps, policy_data="blocks"),
         default_dataset_size=1_000_000, rebase_dims=(0, 1),
         maze=_maze, goal_cell=_goal, env_id=_env,
     ))

@@ -204,7 +204,8 @@ for _maze, _goal, _env in (("medium", (6, 6), "AntMaze_Medium-v4"), ("large", (7
         register(AntMazeTask(
             name=f"antmaze-{_maze}-{_style}", domain="antmaze", obs_dim=29, act_dim=8,
             horizon=40, dv_stride=25, episode_steps=EPISODE_STEPS, max_span=EPISODE_STEPS,
-            value=ValueSpec(mode="goal", discount=1.0, max_path_length=EPISODE_STEPS),
+            value=ValueSpec(mode="goal", discount=1.0, max_path_length=EPISODE_STEPS,
+                            policy_data="reached+failed-starts"),
             default_dataset_size=1_000_000, rebase_dims=(0, 1),
             profile_overrides={"paper": {"planner.depth": 8}, "smoke": {"data.size": 3000}},
             maze=_maze, style=_style, goal_cell=_goal, env_id=_env,

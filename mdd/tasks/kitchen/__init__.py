@@ -162,6 +162,11 @@ _COMMON = dict(
     episode_steps=EPISODE_STEPS, max_span=EPISODE_STEPS,
     value=ValueSpec(mode="episode", discount=0.997, max_path_length=EPISODE_STEPS),
     default_dataset_size=400, paper_schedule="4x10,6x21",
+    # DV plans over D4RL's Kitchen observation: 9 robot and 21 object joint positions (its 30 goal
+    # values are constant and normalize to zero). FrankaKitchen-v1's 59 values also hold 29
+    # velocities (robot 9..17, objects 39..58): "full" keeps them.
+    state_views={"positions": tuple(range(0, 9)) + tuple(range(18, 39)), "full": None},
+    default_state="positions",
     profile_overrides={
         "paper": {"plan.candidates": 150},
         "cpu": {"data.size": 200},
