@@ -50,6 +50,9 @@ class _BenchTask:
     value = ValueSpec(mode="episode", discount=0.997, max_path_length=1000)
     rebase_dims: tuple[int, ...] = ()
 
+    def state_dims(self, view: str = "") -> None:
+        return None  # plan over every dim of the random data
+
 
 def random_dataset(n: int, obs_dim: int, act_dim: int) -> Dataset:
     rng = np.random.default_rng(0)

@@ -87,10 +87,13 @@ class Compiled:
         kind = torch.device(device).type
         if enabled and _can_compile():
             if inference and kind == "cpu":
-                # Fold the weights into the graph (and the bf16 casts with them, and prepack them
-                # for oneDNN): an evaluation's networks never change. Compilation happens at the
-                # first call, so the option is patched around the calls rather than passed here.
-                self.config = {"freezing": True}
+                # Fold the weights into the graph (and the bf16 casts with them): an evaluation's
+                # networks never change. With frozen weights inductor's own CPU GEMM templates
+                # (AMX/AVX-512 micro-kernels, bias and activations fused in) can be autotuned
+                # against oneDNN: about 15% off a DiT forward here, a few seconds more compiling.
+                # Compilation happens at the first call, so the options are patched around the
+                # calls rather than passed here.
+                self.config = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"}
             mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
             self.compiled = torch.compile(module, dynamic=False, mode=mode)
 

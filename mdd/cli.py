@@ -54,7 +54,7 @@ def resolve_dataset(task, source: str | None, size: int | None = None, seed: int
     from mdd.data import loaders, storage
 
     if source:
-        ds = loaders.load_dataset(source)
+        ds = loaders.load_dataset(source, task)
         return ds.validate(f"dataset {source}", task.obs_dim, task.act_dim), source
     size = size or task.default_dataset_size
     path = task.default_dataset_path()
@@ -143,6 +143,7 @@ def train_main(argv: list[str] | None = None) -> int:
         run_dir = args.out or Path("runs") / task.name / str(schedule).replace(",", "_")
         size = args.dataset_size or cfg.data.size or None
         ds, source = resolve_dataset(task, args.dataset, size, progress=not args.quiet)
+        task.check_trainable(ds, schedule)
         result = train(task, schedule, cfg, ds, run_dir, resume=args.resume, profile=args.profile,
                        dataset_source=source, progress=not args.quiet, track=not args.no_mlflow)
         print(f"trained {task.name} {schedule} to step {result.step} in {result.seconds:.0f} s -> {result.run_dir}")
@@ -208,7 +209,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
 
     def body(args: argparse.Namespace) -> int:
         from mdd.config import parse_set_args, resolve
-        from mdd.sweep.runner import SweepOptions, format_table, ranked, run_sweep
+        from mdd.sweep.runner import SweepOptions, failed_trials, format_table, ranked, run_sweep
         from mdd.sweep.space import space_for
         from mdd.tasks import domain_tasks
 
@@ -226,13 +227,25 @@ def sweep_main(argv: list[str] | None = None) -> int:
                             tasks=args.tasks.split(",") if args.tasks else None)
 
         def ensure_dataset(task) -> str:
+            """Before any worker starts: the dataset exists and the references can train on it."""
             task.reference_scores()  # computed once here rather than by every worker
-            return resolve_dataset(task, None, cfg.data.size or None)[1]
+            ds, source = resolve_dataset(task, None, cfg.data.size or None)
+            task.check_trainable(ds, task.dv_schedule)
+            return source
 
         start = time.perf_counter()
         study = run_sweep(opts, ensure_dataset, echo=lambda line: print(line, flush=True))
         print(f"\n{args.domain} sweep ({len(study.trials)} trials in the study, {time.perf_counter() - start:.0f} s) -> {out}")
-        print(format_table(ranked(study)))
+        rows = ranked(study)
+        print(format_table(rows))
+        failures = failed_trials(study)
+        if failures:
+            print(f"{len(failures)} trial(s) failed:")
+            for number, schedule, error in failures:
+                print(f"  trial {number:>3} {schedule:<24} {error[:160]}")
+        if not rows:
+            print(f"mdd-sweep: no trial finished ({len(failures)} failed)", file=sys.stderr)
+            return 1
         return 0
 
     return _run("mdd-sweep", body, parser, argv)

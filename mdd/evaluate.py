@@ -19,6 +19,7 @@ from mdd.config import Config
 from mdd.planner import MCSSPlanner
 from mdd.schedule import Schedule
 from mdd.tasks import get_task
+from mdd.tasks.base import episode_seed
 
 EVAL_FILE = "eval.json"
 
@@ -38,6 +39,7 @@ class EvalResult:
     seed: int
     step: int
     normalized: list[float]
+    episode_seeds: list[int]  # first and last environment seed of the episodes (disjoint from the data's)
 
     def summary(self) -> str:
         return (f"{self.task} {self.schedule}: normalized {self.normalized_mean:.1f} ± {self.normalized_se:.1f} "
@@ -84,6 +86,7 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
         raw_mean=float(raw.mean()), raw_se=_se(raw), ref_random=ref.random, ref_expert=ref.expert,
         seconds=time.perf_counter() - start, seed=seed, step=int(state["step"]),
         normalized=[float(x) for x in normalized],
+        episode_seeds=[episode_seed(seed, 0), episode_seed(seed, episodes - 1)],
     )
     path = Path(run_dir) / EVAL_FILE
     tmp = path.with_name(path.name + ".partial")

@@ -92,7 +92,8 @@ class Trainer:
         dev = self.cfg.train.device
         starts = self.windows.sample_starts(self.cfg.train.batch_size, g)
         plans, values = self.windows.planner_batch(starts)
-        cond, actions = self.windows.inverse_dynamics_batch(self.windows.sample_policy_starts(self.cfg.train.batch_size, g))
+        policy_starts = self.windows.sample_policy_starts(self.cfg.train.batch_size, g)
+        cond, actions = self.windows.inverse_dynamics_batch(policy_starts)
         out = {}
 
         with accel.autocast(self.dtype, dev):

@@ -44,3 +44,22 @@ def test_policy_returns_bounded_actions_for_every_environment():
     planner = MCSSPlanner(smoke_agent(), Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0), rebase_dims=(0, 1))
     actions = planner(np.random.default_rng(0).normal(size=(5, 3)))
     assert actions.shape == (5, 2) and np.abs(actions).max() <= 1.0
+
+
+def test_a_smaller_batch_is_padded_to_the_largest_seen_and_answered_in_order():
+    planner = MCSSPlanner(smoke_agent(), Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0))
+    shapes = []
+    plan = planner.plan
+    planner.plan = lambda obs: (shapes.append(tuple(obs.shape)), plan(obs))[1]
+    planner(np.zeros((4, 3)))
+    actions = planner(np.zeros((2, 3)))  # the last, partial batch of an evaluation
+    assert shapes == [(4, 3), (4, 3)] and actions.shape == (2, 2)
+
+
+def test_planning_precision_and_solver_come_from_the_config():
+    agent = Agent(resolve("smoke", overrides={"plan.precision": "bf16", "plan.solver": "dpm++2m",
+                                              "plan.candidates": 3}), Schedule.parse("2x4"), 3, 2)
+    planner = MCSSPlanner(agent, Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0))
+    assert planner.dtype is torch.bfloat16
+    chosen, values = planner.plan(torch.randn(2, 3))
+    assert chosen.dtype == torch.float32 and values.shape == (2, 3) and torch.isfinite(chosen).all()

@@ -403,6 +403,13 @@ def ranked(study: optuna.Study) -> list[dict]:
     return rows
 
 
+def failed_trials(study: optuna.Study) -> list[tuple[int, str, str]]:
+    """(number, schedule, error) of every trial that failed on its own (not interrupted by a dead driver)."""
+    return [(t.number, t.user_attrs.get("schedule", "?"), t.user_attrs.get("error", "unknown error"))
+            for t in study.get_trials(deepcopy=False)
+            if t.state == optuna.trial.TrialState.FAIL and "interrupted" not in t.user_attrs]
+
+
 def _summary_metrics(study, parent) -> None:
     rows = ranked(study)
     if rows:

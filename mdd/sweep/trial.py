@@ -87,7 +87,7 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
     tasks = [get_task(name) for name in spec.tasks]
     for task in tasks:
         task.validate_schedule(schedule)
-    datasets = {t.name: loaders.load_dataset(spec.datasets[t.name]) for t in tasks}
+    datasets = {t.name: loaders.load_dataset(spec.datasets[t.name], t) for t in tasks}
     cfgs = {(t.name, seed): resolve(spec.profile, t.overrides_for(spec.profile), {**spec.overrides, "train.seed": seed})
             for t in tasks for seed in spec.seeds}
     total = next(iter(cfgs.values())).train.steps

@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
-from mdd.errors import ConfigError
+from mdd.errors import ConfigError, DatasetError
 from mdd.paths import data_dir
 from mdd.schedule import Schedule
 
@@ -33,6 +33,19 @@ def robotics():
     module = sys.modules["gymnasium_robotics"]
     gymnasium.register_envs(module)
     return module
+
+
+# Environment seeds: data generation seeds its envs below 2**31 (Kitchen's demo i of seed s uses
+# s * 1_000_003 + i, the mazes draw from [0, 2**31)); evaluation episodes start at
+# EVAL_SEED_BASE, so no evaluation starts where a training demonstration started.
+EVAL_SEED_BASE = 2**31
+EPISODES_PER_SEED = 100_000
+REFERENCE_SEED = 10_000  # the evaluation seed that reference-score episodes use
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """Environment seed of evaluation episode ``episode`` under evaluation seed ``seed``."""
+    return EVAL_SEED_BASE + seed * EPISODES_PER_SEED + episode
 
 
 # A policy maps a batch of observations (n, obs_dim) to actions (n, act_dim).
@@ -96,6 +109,35 @@ class Task(ABC):
     def default_dataset_path(self):
         return data_dir() / "datasets" / f"{self.name}.hdf5"
 
+    def check_trainable(self, ds: Dataset, schedule: Schedule) -> None:
+        """Reject, naming the task, a dataset that ``schedule`` cannot be trained on."""
+        from mdd.data.windows import path_bounds, policy_segments
+
+        if ds.obs_dim != self.obs_dim:
+            raise DatasetError(f"{self.name}: dataset observations have {ds.obs_dim} dims, the task has {self.obs_dim}")
+        if len(ds) <= schedule.span:
+            raise DatasetError(f"{self.name}: dataset has {len(ds)} steps, no more than the schedule's span "
+                               f"{schedule.span}")
+        try:
+            path_bounds(ds, self.value)
+            if len(policy_segments(ds, self.value, schedule.span)[0]) == 0:
+                raise DatasetError("no steps to train the inverse dynamics on")
+        except DatasetError as exc:
+            raise DatasetError(f"{self.name}: {exc}") from None
+
+    def minari_observations(self, observations) -> np.ndarray:
+        """A Minari episode's observations (n + 1 rows; a dict for goal-conditioned envs) in this
+        task's stored layout. By default the dict's "observation" entry."""
+        if isinstance(observations, dict):
+            if "observation" not in observations:
+                raise DatasetError(f"Minari observations have keys {sorted(observations)}, none named 'observation'")
+            return np.asarray(observations["observation"])
+        return np.asarray(observations)
+
+    def minari_rewards(self, observations, rewards: np.ndarray) -> np.ndarray:
+        """One Minari episode's rewards (n,) in this task's convention; by default the file's."""
+        return rewards
+
     @abstractmethod
     def generate_dataset(self, size: int, seed: int = 0, progress: bool = True) -> Dataset:
         """Make a D4RL-like dataset of ``size`` units (steps or episodes, as the domain counts)."""
@@ -131,7 +173,7 @@ class Task(ABC):
     def reference_scores(self, episodes: int = 100) -> ReferenceScores:
         """Computed once per task and generator version, then cached in the data directory."""
         path = data_dir() / "reference_scores.json"
-        key = f"{self.name}@{self.generator_version}/{episodes}"
+        key = f"{self.name}@{self.generator_version}/{episodes}/eval-seeds-2"
         cache = json.loads(path.read_text()) if path.exists() else {}
         if key not in cache:
             ref = self.compute_reference_scores(episodes)

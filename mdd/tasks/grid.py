@@ -45,6 +45,11 @@ class MazeGrid:
             self._next[goal] = {c: (c[0] + moves[best[c]][0], c[1] + moves[best[c]][1]) for c in self.open_cells}
         return self._next[goal]
 
+    def goal_rewards(self, positions: np.ndarray, goal_cell: tuple[int, int], radius: float) -> np.ndarray:
+        """1 where a position (n, >= 2; x, y first) lies within ``radius`` of the goal cell's center."""
+        goal = self.cell_to_xy(goal_cell)
+        return (np.linalg.norm(np.asarray(positions)[:, :2] - goal, axis=1) <= radius).astype(np.float32)
+
     def waypoint(self, xy: np.ndarray, goal_cell: tuple[int, int], goal_xy: np.ndarray) -> np.ndarray:
         cell = self.xy_to_cell(xy)
         if cell == goal_cell or cell not in self.next_cells(goal_cell):

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.tasks import register
-from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
+from mdd.tasks.base import REFERENCE_SEED, Policy, ReferenceScores, Task, episode_seed, robotics
 from mdd.tasks.grid import MazeGrid
 
 GOAL_RADIUS = 0.5
@@ -110,7 +110,7 @@ class Maze2DTask(Task):
         goal_xy = grid.cell_to_xy(self.goal_cell)
         scores = np.zeros(episodes)
         for ids, envs, bar in self.episode_batches(episodes, num_envs, self.make_env, progress):
-            obs = np.stack([env.reset(seed=seed + i, options={"goal_cell": np.array(self.goal_cell)})[0]["observation"]
+            obs = np.stack([env.reset(seed=episode_seed(seed, i), options={"goal_cell": np.array(self.goal_cell)})[0]["observation"]
                             for env, i in zip(envs, ids)])
             arrival = np.full(len(ids), -1)
             for t in range(self.episode_steps):
@@ -130,14 +130,20 @@ class Maze2DTask(Task):
 
         return act
 
+    def minari_rewards(self, observations, rewards: np.ndarray) -> np.ndarray:
+        """Minari's goal-conditioned data are rewarded for per-episode goals; D4RL's task scores one
+        fixed goal: 1 where the next position after the step lies within 0.5 of it."""
+        if not isinstance(observations, dict) or "achieved_goal" not in observations:
+            return rewards
+        return self.grid.goal_rewards(np.asarray(observations["achieved_goal"])[1:], self.goal_cell, GOAL_RADIUS)
+
     def compute_reference_scores(self, episodes: int) -> ReferenceScores:
         rng = np.random.default_rng(12345)
 
         def random_policy(obs: np.ndarray) -> np.ndarray:
             return rng.uniform(-1.0, 1.0, (len(obs), self.act_dim))
 
-        # Seeds far from the evaluation seeds, so references and evaluations use other starts.
-        base = 1_000_000
+        base = REFERENCE_SEED  # other starts than the evaluations' (and than the data's)
         expert = self.run_episodes(self.expert_policy(), episodes, seed=base, num_envs=episodes, progress=False)
         rand = self.run_episodes(random_policy, episodes, seed=base, num_envs=episodes, progress=False)
         return ReferenceScores(random=float(rand.mean()), expert=float(expert.mean()), episodes=episodes)

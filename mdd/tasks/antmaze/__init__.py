@@ -28,9 +28,9 @@ from tqdm.auto import tqdm
 
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
-from mdd.errors import MddError
+from mdd.errors import DatasetError, MddError
 from mdd.tasks import register
-from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
+from mdd.tasks.base import Policy, ReferenceScores, Task, episode_seed, robotics
 from mdd.tasks.grid import MazeGrid
 from mdd.tasks.antmaze.controller import FALLEN_Z, Controller
 
@@ -39,7 +39,12 @@ EPISODE_STEPS = 1000
 ACTION_NOISE = 0.2
 SCALING = 4.0  # maze cell size of gymnasium-robotics' AntMaze (and D4RL's)
 START_CELL = (1, 1)
-GENERATOR_VERSION = "3"
+GENERATOR_VERSION = "4"  # 4: a small dataset starts its episodes near the evaluation goal
+# A dataset smaller than this (the smoke profile's) is too short for random walks to reach the
+# evaluation goal, and a dataset that never reaches it trains no critic: its episodes start
+# within NEAR_GOAL_CELLS grid moves of the goal cell and chase the evaluation goal first.
+SMALL_DATASET = 30_000
+NEAR_GOAL_CELLS = 3
 # How far ahead on the path the controller's waypoint sits. Short: the ant keeps to the
 # corridors' center lines and falls less (measured: 1.0 beat 1.5 and 2.0 on both mazes), at some
 # cost in speed.
@@ -126,14 +131,18 @@ class AntMazeTask(Task):
             cell = choices[rng.integers(len(choices))]
             return cell, grid.cell_to_xy(cell) + rng.uniform(-0.25, 0.25, 2) * SCALING
 
+        near_goal = size < SMALL_DATASET
+        if near_goal:
+            moves = {c: len(grid.path(grid.cell_to_xy(c), self.goal_cell, eval_goal)) - 1 for c in grid.open_cells}
+            starts = [c for c, n in moves.items() if 1 <= n <= NEAR_GOAL_CELLS]
         t = 0
         bar = tqdm(total=size, desc=f"generate {self.name}", unit="step", disable=not progress, mininterval=1.0)
         while t < size:
-            start = cells[rng.integers(len(cells))]
+            start = (starts if near_goal else cells)[rng.integers(len(starts if near_goal else cells))]
             env.reset(seed=int(rng.integers(2**31)), options={"reset_cell": np.array(start),
                                                                "goal_cell": np.array(self.goal_cell)})
             obs = observation(env)
-            goal_cell, goal_xy = new_goal(start)
+            goal_cell, goal_xy = (self.goal_cell, eval_goal) if near_goal else new_goal(start)
             for _ in range(min(EPISODE_STEPS, size - t)):
                 act = nav(obs[None], goal_cell, goal_xy)[0]
                 act = np.clip(act + ACTION_NOISE * rng.standard_normal(self.act_dim), -1.0, 1.0)
@@ -159,6 +168,7 @@ class AntMazeTask(Task):
             "generator_version": GENERATOR_VERSION, "action_noise": ACTION_NOISE, "style": self.style,
             "eval_goal_cell": list(self.goal_cell), "ref_min_score": 0.0, "ref_max_score": 1.0,
             "observation": "x, y, then the env's 27 (D4RL's 29)",
+            "near_goal_starts": bool(near_goal),
         }
         return Dataset(observations, actions, rewards, np.zeros(size, bool), timeouts,
                        infos={"goal": goals, "fell": fell}, meta=meta)
@@ -171,7 +181,7 @@ class AntMazeTask(Task):
         success = np.zeros(episodes)
         for ids, envs, bar in self.episode_batches(episodes, num_envs, self.make_env, progress):
             for env, i in zip(envs, ids):
-                env.reset(seed=seed + i, options={"reset_cell": np.array(START_CELL),
+                env.reset(seed=episode_seed(seed, i), options={"reset_cell": np.array(START_CELL),
                                                   "goal_cell": np.array(self.goal_cell)})
             obs = np.stack([observation(env) for env in envs])
             reached = np.zeros(len(ids), bool)
@@ -193,6 +203,21 @@ class AntMazeTask(Task):
         nav = self.navigator(grid, Controller())
         goal_xy = grid.cell_to_xy(self.goal_cell)
         return lambda obs: nav(obs, self.goal_cell, goal_xy)
+
+    def minari_observations(self, observations) -> np.ndarray:
+        """Minari keeps the torso x, y in ``achieved_goal``: put them in front, as D4RL's 29 values."""
+        if not isinstance(observations, dict) or not {"observation", "achieved_goal"} <= set(observations):
+            raise DatasetError(f"{self.name}: a Minari AntMaze episode has dict observations with "
+                               "'observation' and 'achieved_goal'")
+        return np.concatenate([np.asarray(observations["achieved_goal"])[:, :2],
+                               np.asarray(observations["observation"])], axis=1)
+
+    def minari_rewards(self, observations, rewards: np.ndarray) -> np.ndarray:
+        """Minari's goal-conditioned data are rewarded for per-episode goals; D4RL's task scores one
+        fixed goal: 1 where the torso after the step lies within 0.5 of it."""
+        if not isinstance(observations, dict) or "achieved_goal" not in observations:
+            return rewards
+        return self.grid.goal_rewards(np.asarray(observations["achieved_goal"])[1:], self.goal_cell, GOAL_RADIUS)
 
     def compute_reference_scores(self, episodes: int) -> ReferenceScores:
         # D4RL's AntMaze normalization: raw score is success (0 or 1), normalized = 100 x success rate.

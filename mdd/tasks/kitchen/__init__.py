@@ -28,7 +28,7 @@ from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.errors import MddError
 from mdd.tasks import register
-from mdd.tasks.base import Policy, ReferenceScores, Task, robotics
+from mdd.tasks.base import Policy, ReferenceScores, Task, episode_seed, robotics
 from mdd.tasks.kitchen.expert import SUBTASKS, ScriptedExpert
 
 ENV_ID = "FrankaKitchen-v1"
@@ -136,7 +136,7 @@ class KitchenTask(Task):
                      progress: bool = True) -> np.ndarray:
         scores = np.zeros(episodes)
         for ids, envs, bar in self.episode_batches(episodes, num_envs, make_env, progress):
-            obs = np.stack([env.reset(seed=seed + i)[0]["observation"] for env, i in zip(envs, ids)])
+            obs = np.stack([env.reset(seed=episode_seed(seed, i))[0]["observation"] for env, i in zip(envs, ids)])
             active = np.ones(len(ids), bool)
             done: list[set[str]] = [set() for _ in ids]
             for _ in range(self.episode_steps):
@@ -151,6 +151,25 @@ class KitchenTask(Task):
                     break
             scores[ids] = [len(d & set(TARGETS)) for d in done]
         return scores
+
+    def minari_rewards(self, observations, rewards: np.ndarray) -> np.ndarray:
+        """The evaluation targets completed so far (D4RL's and the generated data's reward), by the
+        env's own test on the recorded goals: a target is done from the first step after which its
+        achieved goal lies within BONUS_THRESH of the desired one. Minari's files hold
+        FrankaKitchen's own reward instead (the tasks completed at that step)."""
+        achieved, desired = (observations.get(k) if isinstance(observations, dict) else None
+                             for k in ("achieved_goal", "desired_goal"))
+        if not isinstance(achieved, dict) or not isinstance(desired, dict):
+            return np.cumsum(rewards)  # per-step completions of the env's tasks, counted so far
+        robotics()
+        from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH
+
+        done = np.zeros(len(rewards))
+        for target in TARGETS:
+            if target in achieved and target in desired:
+                gap = np.linalg.norm(np.asarray(achieved[target])[1:] - np.asarray(desired[target])[1:], axis=1)
+                done += np.maximum.accumulate(gap < BONUS_THRESH)
+        return done
 
     def compute_reference_scores(self, episodes: int) -> ReferenceScores:
         # D4RL's Kitchen normalization: no target done = 0, all four targets = 100.
