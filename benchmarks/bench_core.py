@@ -113,6 +113,10 @@ def measure(profile: str, overrides: dict, state_dim: int, repeats: int, envs: i
     sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
     obs = torch.randn(envs, state_dim, device=dev)
     train_ms = median_ms(trainer.train_step, repeats, sync=sync)
+    budget = trainer.critic_steps
+    trainer.critic_steps = 0  # past critic.steps (DV scores with its 200k-step critic): planner + inverse dynamics
+    late_ms = median_ms(trainer.train_step, repeats, sync=sync)
+    trainer.critic_steps = budget
     decide_ms = median_ms(lambda: planner.act(obs), repeats, sync=sync)
     # FLOPs from an eager fp32 twin: the same shapes, with every op visible to the counter.
     eager = {**overrides, "train.compile": False, "plan.compile": False,
@@ -127,6 +131,7 @@ def measure(profile: str, overrides: dict, state_dim: int, repeats: int, envs: i
             "plan_precision": str(planner.dtype or torch.float32).replace("torch.", ""),
             "compiled": planner.denoiser.is_compiled,
             "iteration_ms": round(train_ms, 1), "iteration_gflop": round(train_flops / 1e9, 1),
+            "iteration_without_critic_ms": round(late_ms, 1), "critic_steps": budget, "train_steps": trainer.cfg.train.steps,
             "decision_ms": round(decide_ms, 1), "decision_gflop": round(decide_flops / 1e9, 1)}
 
 
@@ -153,6 +158,14 @@ def table(rows: list[dict], peaks: dict[str, float], machine: str) -> str:
                          f"{prec} | {ms:.1f} | {gflop:.1f} | {rate:.0f} | {100 * rate / peaks['fp32']:.0f}% | "
                          f"{100 * rate / peaks['bf16']:.0f}% | {dv if dv else '-'} | "
                          f"{f'{dv / ms:.1f}x' if dv else '-'} |")
+    for r in rows:
+        share = r["critic_steps"] / r["train_steps"]
+        mean = share * r["iteration_ms"] + (1 - share) * r["iteration_without_critic_ms"]
+        dv = r.get("dv_iteration_ms")
+        lines.append(f"\nState dim {r['state_dim']}: past the critic's {r['critic_steps']} of {r['train_steps']} steps an "
+                     f"iteration takes {r['iteration_without_critic_ms']:.1f} ms, so a whole run averages {mean:.1f} ms "
+                     f"per iteration" + (f" ({dv / mean:.1f}x DV's, whose code trains its critic every step)" if dv else "")
+                     + ".")
     return "\n".join(lines)
 
 

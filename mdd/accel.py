@@ -93,7 +93,9 @@ class Compiled:
                 # against oneDNN: about 15% off a DiT forward here, a few seconds more compiling.
                 # Compilation happens at the first call, so the options are patched around the
                 # calls rather than passed here.
-                self.config = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"}
+                self.config = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
+                               "max_autotune_report_choices_stats": False}
+                _quiet_autotune()
             mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
             self.compiled = torch.compile(module, dynamic=False, mode=mode)
 
@@ -113,6 +115,16 @@ class Compiled:
                             type(self.module).__name__)
                 self.compiled = None
         return self.module(*args)
+
+
+def _quiet_autotune() -> None:
+    """Inductor prints every autotuned GEMM's timings to stderr; an evaluation's output stays clean."""
+    try:
+        import torch._inductor.select_algorithm as select_algorithm
+
+        select_algorithm.PRINT_AUTOTUNE = False
+    except Exception:  # another torch layout: the tables get printed, nothing else changes
+        pass
 
 
 def _inductor_config(options: dict) -> contextlib.AbstractContextManager:
