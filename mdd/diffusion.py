@@ -64,11 +64,12 @@ class VPSDE:
         b, d = first.shape
         x = temperature * torch.randn((b, horizon, d), generator=generator, device=first.device)
         x[:, 0] = first
-        grid = [self._scalar_alpha_sigma(t) for t in self.time_grid(steps)]
+        times = self.time_grid(steps)
+        grid = [self._scalar_alpha_sigma(t) for t in times]
         lambdas = [math.log(a / s) for a, s in grid]
         t_now = torch.empty(b, device=first.device)
         prev_x0, prev_h = None, None
-        for i, t in enumerate(self.time_grid(steps)[:-1]):
+        for i, t in enumerate(times[:-1]):
             (a_now, s_now), (a_next, s_next) = grid[i], grid[i + 1]
             eps = model(x, t_now.fill_(t)).float()
             x0 = (x - s_now * eps) / a_now
@@ -111,7 +112,9 @@ class DDPM:
              generator: torch.Generator | None = None) -> torch.Tensor:
         k = torch.randint(self.steps, (a0.shape[0],), generator=generator, device=a0.device)
         noise = torch.randn(a0.shape, generator=generator, device=a0.device)
-        alpha, sigma = self.alpha.to(a0.device)[k][:, None], self.sigma.to(a0.device)[k][:, None]
+        if self.alpha.device != a0.device:  # moved once, not at every training step
+            self.alpha, self.sigma = self.alpha.to(a0.device), self.sigma.to(a0.device)
+        alpha, sigma = self.alpha[k][:, None], self.sigma[k][:, None]
         return F.mse_loss(model(alpha * a0 + sigma * noise, k, cond).float(), noise)
 
     def sample_grid(self, sampling_steps: int | None = None) -> list[int]:

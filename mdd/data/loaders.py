@@ -28,8 +28,8 @@ def load_dataset(source: str, task=None) -> Dataset:
     return storage.load(source)
 
 
-def _flat_observation(obs) -> np.ndarray:
-    # Without a task: the "observation" entry of a dict observation.
+def flat_observation(obs) -> np.ndarray:
+    """A Minari episode's observations as an array: a dict's "observation" entry, else as they are."""
     if isinstance(obs, dict):
         if "observation" not in obs:
             raise DatasetError(f"Minari observation dict has keys {sorted(obs)}, none named 'observation'")
@@ -43,8 +43,7 @@ def episodes_to_dataset(episodes, meta: dict, task=None) -> Dataset:
     obs, act, rew, term, trunc = [], [], [], [], []
     relabelled = False
     for ep in episodes:
-        o = (task.minari_observations(ep.observations) if task is not None
-             else _flat_observation(ep.observations))
+        o = task.minari_observations(ep.observations) if task is not None else flat_observation(ep.observations)
         n = len(o) - 1
         if task is not None and o.shape[1] != task.obs_dim:
             raise DatasetError(f"{name}: observations map to {o.shape[1]} values per step, "

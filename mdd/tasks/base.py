@@ -128,11 +128,9 @@ class Task(ABC):
     def minari_observations(self, observations) -> np.ndarray:
         """A Minari episode's observations (n + 1 rows; a dict for goal-conditioned envs) in this
         task's stored layout. By default the dict's "observation" entry."""
-        if isinstance(observations, dict):
-            if "observation" not in observations:
-                raise DatasetError(f"Minari observations have keys {sorted(observations)}, none named 'observation'")
-            return np.asarray(observations["observation"])
-        return np.asarray(observations)
+        from mdd.data.loaders import flat_observation
+
+        return flat_observation(observations)
 
     def minari_rewards(self, observations, rewards: np.ndarray) -> np.ndarray:
         """One Minari episode's rewards (n,) in this task's convention; by default the file's."""

@@ -50,6 +50,14 @@ class MazeGrid:
         goal = self.cell_to_xy(goal_cell)
         return (np.linalg.norm(np.asarray(positions)[:, :2] - goal, axis=1) <= radius).astype(np.float32)
 
+    def relabel_minari_rewards(self, observations, rewards: np.ndarray, goal_cell: tuple[int, int],
+                               radius: float) -> np.ndarray:
+        """Minari's maze data are rewarded for per-episode goals; D4RL's tasks score one fixed goal:
+        1 where the position after the step (``achieved_goal``) lies within ``radius`` of it."""
+        if not isinstance(observations, dict) or "achieved_goal" not in observations:
+            return rewards
+        return self.goal_rewards(np.asarray(observations["achieved_goal"])[1:], goal_cell, radius)
+
     def waypoint(self, xy: np.ndarray, goal_cell: tuple[int, int], goal_xy: np.ndarray) -> np.ndarray:
         cell = self.xy_to_cell(xy)
         if cell == goal_cell or cell not in self.next_cells(goal_cell):

@@ -131,11 +131,7 @@ class Maze2DTask(Task):
         return act
 
     def minari_rewards(self, observations, rewards: np.ndarray) -> np.ndarray:
-        """Minari's goal-conditioned data are rewarded for per-episode goals; D4RL's task scores one
-        fixed goal: 1 where the next position after the step lies within 0.5 of it."""
-        if not isinstance(observations, dict) or "achieved_goal" not in observations:
-            return rewards
-        return self.grid.goal_rewards(np.asarray(observations["achieved_goal"])[1:], self.goal_cell, GOAL_RADIUS)
+        return self.grid.relabel_minari_rewards(observations, rewards, self.goal_cell, GOAL_RADIUS)
 
     def compute_reference_scores(self, episodes: int) -> ReferenceScores:
         rng = np.random.default_rng(12345)

@@ -132,13 +132,14 @@ class AntMazeTask(Task):
             return cell, grid.cell_to_xy(cell) + rng.uniform(-0.25, 0.25, 2) * SCALING
 
         near_goal = size < SMALL_DATASET
+        pool = cells
         if near_goal:
             moves = {c: len(grid.path(grid.cell_to_xy(c), self.goal_cell, eval_goal)) - 1 for c in grid.open_cells}
-            starts = [c for c, n in moves.items() if 1 <= n <= NEAR_GOAL_CELLS]
+            pool = [c for c, n in moves.items() if 1 <= n <= NEAR_GOAL_CELLS]
         t = 0
         bar = tqdm(total=size, desc=f"generate {self.name}", unit="step", disable=not progress, mininterval=1.0)
         while t < size:
-            start = (starts if near_goal else cells)[rng.integers(len(starts if near_goal else cells))]
+            start = pool[rng.integers(len(pool))]
             env.reset(seed=int(rng.integers(2**31)), options={"reset_cell": np.array(start),
                                                                "goal_cell": np.array(self.goal_cell)})
             obs = observation(env)
@@ -213,11 +214,7 @@ class AntMazeTask(Task):
                                np.asarray(observations["observation"])], axis=1)
 
     def minari_rewards(self, observations, rewards: np.ndarray) -> np.ndarray:
-        """Minari's goal-conditioned data are rewarded for per-episode goals; D4RL's task scores one
-        fixed goal: 1 where the torso after the step lies within 0.5 of it."""
-        if not isinstance(observations, dict) or "achieved_goal" not in observations:
-            return rewards
-        return self.grid.goal_rewards(np.asarray(observations["achieved_goal"])[1:], self.goal_cell, GOAL_RADIUS)
+        return self.grid.relabel_minari_rewards(observations, rewards, self.goal_cell, GOAL_RADIUS)
 
     def compute_reference_scores(self, episodes: int) -> ReferenceScores:
         # D4RL's AntMaze normalization: raw score is success (0 or 1), normalized = 100 x success rate.
