@@ -140,6 +140,7 @@ def train_main(argv: list[str] | None = None) -> int:
         if args.resume and args.set:
             raise MddError("--set cannot change a resumed run: it continues with its checkpoint's config")
         cfg = resolve(args.profile, task.overrides_for(args.profile), parse_set_args(args.set))
+        task.check_config(cfg)
         run_dir = args.out or Path("runs") / task.name / str(schedule).replace(",", "_")
         size = args.dataset_size or cfg.data.size or None
         ds, source = resolve_dataset(task, args.dataset, size, progress=not args.quiet)
@@ -220,6 +221,8 @@ def sweep_main(argv: list[str] | None = None) -> int:
             span_max=args.span_max)
         overrides = parse_set_args(args.set)
         cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **overrides})
+        for task in tasks:
+            task.check_config(cfg)
         out = args.out or Path("runs") / "sweeps" / args.domain
         opts = SweepOptions(domain=args.domain, trials=args.trials, space=space, out=out, workers=args.workers,
                             seeds=args.seeds, resume=args.resume, address=args.address, storage=args.storage,
@@ -302,6 +305,7 @@ def report_main(argv: list[str] | None = None) -> int:
         for name, schedule in todo:
             task = get_task(name)
             cfg = resolve(args.profile, task.overrides_for(args.profile), overrides)
+            task.check_config(cfg)
             dataset, source = resolve_dataset(task, None, cfg.data.size or None)
             run_dir = args.out / name / schedule.replace(",", "_")
             train(task, task.validate_schedule(schedule), cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),

@@ -128,3 +128,11 @@ def test_a_stale_generated_dataset_is_regenerated(capsys, tmp_path, monkeypatch)
         f.attrs["marker"] = "mine"
     ds, _ = resolve_dataset(task, None, 3000, progress=False)
     assert ds.meta["marker"] == "mine"
+
+
+def test_a_state_view_the_task_lacks_is_refused_before_any_data_is_made(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MDD_DATA_DIR", str(tmp_path / "data"))
+    err = one_line_error(capsys, train_main(["kitchen-partial", "--profile", "smoke", "--set", "data.state=velocities",
+                                             "--no-mlflow", "--quiet"]))
+    assert "task kitchen-partial has no state view 'velocities': use one of positions, full" in err
+    assert not (tmp_path / "data" / "datasets").exists()

@@ -92,6 +92,10 @@ class Task(ABC):
             raise ConfigError(f"task {self.name} has no state view {name!r}: use one of {', '.join(self.state_views)}")
         return self.state_views[name]
 
+    def check_config(self, cfg) -> None:
+        """Config values that only this task can judge (before any data is generated or loaded)."""
+        self.state_dims(cfg.data.state)
+
     def state_dim(self, view: str = "") -> int:
         dims = self.state_dims(view)
         return self.obs_dim if dims is None else len(dims)
