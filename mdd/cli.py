@@ -119,6 +119,8 @@ def train_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-train", description="Train a mixed-density planner on one task.")
     parser.add_argument("task")
     parser.add_argument("--schedule", default=None, help="jumps, e.g. 4x10,6x21 (default: the task's DV stride)")
+    parser.add_argument("--method", default="mdd", choices=("mdd", "bc"),
+                        help="mdd: the diffusion planner (default); bc: the behaviour-cloning baseline (bc.* config)")
     parser.add_argument("--profile", default="cpu", help="smoke, cpu or paper (default: cpu)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                         help="override any config value, e.g. --set train.steps=2000 (repeatable)")
@@ -127,6 +129,10 @@ def train_main(argv: list[str] | None = None) -> int:
                         help="size of a generated default dataset (default: the profile's data.size, else the task's)")
     parser.add_argument("--out", type=Path, default=None, help="run directory (default: runs/<task>/<schedule>)")
     parser.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
+    parser.add_argument("--eval-at", default=None, metavar="STEPS",
+                        help="evaluate at these steps on the way (comma-separated, e.g. 2500,5000,10000): a learning curve")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per --eval-at evaluation (default: eval.episodes)")
+    parser.add_argument("--ledger", type=Path, default=None, help="append each --eval-at evaluation to this results ledger")
     parser.add_argument("--no-mlflow", action="store_true", help="do not track the run in MLflow")
     parser.add_argument("--quiet", action="store_true")
 
@@ -136,21 +142,56 @@ def train_main(argv: list[str] | None = None) -> int:
         from mdd.train import train
 
         task = get_task(args.task)
+        if args.method == "bc" and args.schedule:
+            raise MddError("--schedule does not apply to --method bc")
         schedule = task.validate_schedule(args.schedule or task.dv_schedule)
         if args.resume and args.set:
             raise MddError("--set cannot change a resumed run: it continues with its checkpoint's config")
         cfg = resolve(args.profile, task.overrides_for(args.profile), parse_set_args(args.set))
         task.check_config(cfg)
-        run_dir = args.out or Path("runs") / task.name / str(schedule).replace(",", "_")
+        label = str(schedule).replace(",", "_") if args.method == "mdd" else args.method
+        run_dir = args.out or Path("runs") / task.name / label
+        budgets = _eval_steps(args.eval_at, cfg.bc.steps if args.method == "bc" else cfg.train.steps)
         size = args.dataset_size or cfg.data.size or None
         ds, source = resolve_dataset(task, args.dataset, size, progress=not args.quiet)
-        task.check_trainable(ds, schedule)
-        result = train(task, schedule, cfg, ds, run_dir, resume=args.resume, profile=args.profile,
-                       dataset_source=source, progress=not args.quiet, track=not args.no_mlflow)
-        print(f"trained {task.name} {schedule} to step {result.step} in {result.seconds:.0f} s -> {result.run_dir}")
+        if args.method == "mdd":
+            task.check_trainable(ds, schedule)
+        resume = args.resume
+        for stop in budgets or [None]:
+            result = train(task, schedule, cfg, ds, run_dir, resume=resume, profile=args.profile,
+                           dataset_source=source, progress=not args.quiet, track=not args.no_mlflow,
+                           stop_after=stop, method=args.method)
+            resume = True
+            if stop is not None:
+                _evaluate_and_record(run_dir, args.episodes, args.ledger, args.no_mlflow, args.quiet)
+        print(f"trained {task.name} {schedule if args.method == 'mdd' else args.method} to step {result.step} in {result.seconds:.0f} s -> {result.run_dir}")
         return 0
 
     return _run("mdd-train", body, parser, argv)
+
+
+def _eval_steps(text: str | None, total: int) -> list[int]:
+    if not text:
+        return []
+    try:
+        steps = sorted({int(float(x)) for x in text.split(",") if x.strip()})
+    except ValueError:
+        raise MddError(f"--eval-at {text!r} is not a comma-separated list of steps") from None
+    if not steps or steps[0] < 1 or steps[-1] > total:
+        raise MddError(f"--eval-at steps must lie in 1..train.steps ({total}), got {text!r}")
+    return steps
+
+
+def _evaluate_and_record(run_dir: Path, episodes: int | None, ledger: Path | None, no_mlflow: bool,
+                         quiet: bool) -> None:
+    from mdd.evaluate import evaluate
+
+    result = evaluate(run_dir, episodes, progress=not quiet, track=not no_mlflow)
+    print(result.summary(), flush=True)
+    if ledger is not None:
+        from mdd.report import ledger as results
+
+        results.append(ledger, [results.record_from_run(run_dir, result)])
 
 
 # -- mdd-eval -----------------------------------------------------------------------------------
@@ -163,6 +204,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                         help="override planning settings, e.g. --set plan.candidates=32")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--ledger", type=Path, default=None, help="append the evaluation to this results ledger")
     parser.add_argument("--no-mlflow", action="store_true")
     parser.add_argument("--quiet", action="store_true")
 
@@ -178,6 +220,10 @@ def eval_main(argv: list[str] | None = None) -> int:
             raise MddError(f"--num-envs {args.num_envs} must be >= 1")
         result = evaluate(args.run_dir, args.episodes, args.seed, args.num_envs, parse_set_args(args.set),
                           progress=not (args.quiet or args.json), track=not args.no_mlflow)
+        if args.ledger is not None:
+            from mdd.report import ledger
+
+            ledger.append(args.ledger, [ledger.record_from_run(args.run_dir, result)])
         print(json.dumps(asdict(result), indent=2) if args.json else result.summary())
         return 0
 
@@ -263,7 +309,13 @@ def report_main(argv: list[str] | None = None) -> int:
     tab.add_argument("--store", default=None, help="MLflow tracking URI (default: MLFLOW_TRACKING_URI, else the project's)")
     tab.add_argument("--sweep", type=Path, action="append", default=None,
                      help="sweep folder whose Optuna study to plot (repeatable; default: runs/sweeps/*)")
+    tab.add_argument("--ledger", type=Path, default=None,
+                     help="read a results ledger (e.g. reports/runs.jsonl) instead of the MLflow store")
     tab.add_argument("--no-figures", action="store_true")
+    exp = sub.add_parser("export", help="append the MLflow store's evaluated runs to a results ledger")
+    exp.add_argument("--store", default=None, help="MLflow tracking URI (default: MLFLOW_TRACKING_URI, else the project's)")
+    exp.add_argument("--ledger", type=Path, default=Path("reports") / "runs.jsonl",
+                     help="ledger file (default: reports/runs.jsonl)")
     abl = sub.add_parser("ablations", help="train and evaluate the runs Table 2 still lacks")
     abl.add_argument("--domain", required=True)
     abl.add_argument("--profile", default="cpu")
@@ -275,7 +327,10 @@ def report_main(argv: list[str] | None = None) -> int:
     def tables_body(args: argparse.Namespace) -> int:
         from mdd.report.build import build
 
-        markdown, paths = build(args.out, args.store, args.sweep, with_figures=not args.no_figures)
+        if args.ledger is not None and args.store is not None:
+            raise MddError("--ledger and --store are two sources: give one")
+        markdown, paths = build(args.out, args.store, args.sweep, with_figures=not args.no_figures,
+                                ledger_path=args.ledger)
         print(markdown)
         print(f"wrote {len(paths)} files under {args.out}/: " + ", ".join(p.name for p in paths))
         return 0
@@ -315,7 +370,18 @@ def report_main(argv: list[str] | None = None) -> int:
                   f"({res.episodes} episodes)")
         return 0
 
+    def export_body(args: argparse.Namespace) -> int:
+        from mdd.report import ledger
+        from mdd.report.build import store_uri
+
+        if args.ledger.exists():
+            ledger.read(args.ledger)  # a malformed ledger is refused before the store is read
+        records = ledger.from_store(store_uri(args.store), progress=True)
+        added = ledger.append(args.ledger, records)
+        print(f"{args.ledger}: {added} new records ({len(records) - added} already there)")
+        return 0
+
     def body(args: argparse.Namespace) -> int:
-        return tables_body(args) if args.command == "tables" else ablations_body(args)
+        return {"tables": tables_body, "export": export_body, "ablations": ablations_body}[args.command](args)
 
     return _run("mdd-report", body, parser, argv)

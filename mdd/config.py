@@ -55,6 +55,17 @@ class InvDynConfig:
 
 
 @dataclass
+class BCConfig:
+    """The behaviour-cloning floor (``mdd-train --method bc``): an MLP from state to action."""
+
+    hidden: int = 256
+    layers: int = 3  # hidden layers
+    steps: int = 20_000
+    batch_size: int = 256
+    lr: float = 1e-3
+
+
+@dataclass
 class TrainConfig:
     steps: int = 1_000_000
     batch_size: int = 128
@@ -97,6 +108,7 @@ class Config:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
     invdyn: InvDynConfig = field(default_factory=InvDynConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -147,6 +159,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "invdyn.hidden": 32,
         "invdyn.emb_dim": 16,
         "invdyn.steps": 4,
+        "bc.hidden": 32,
+        "bc.steps": 50,
+        "bc.batch_size": 32,
         "invdyn.sampling_steps": 4,
         "train.steps": 20,
         "train.batch_size": 16,
@@ -218,6 +233,8 @@ def _check(cfg: Config) -> None:
         "critic.d_model": cfg.critic.d_model, "critic.depth": cfg.critic.depth,
         "invdyn.hidden": cfg.invdyn.hidden, "invdyn.steps": cfg.invdyn.steps,
         "train.steps": cfg.train.steps, "train.batch_size": cfg.train.batch_size,
+        "bc.hidden": cfg.bc.hidden, "bc.layers": cfg.bc.layers, "bc.steps": cfg.bc.steps,
+        "bc.batch_size": cfg.bc.batch_size,
         "plan.candidates": cfg.plan.candidates, "plan.sampling_steps": cfg.plan.sampling_steps,
         "plan.num_envs": cfg.plan.num_envs,
         "eval.episodes": cfg.eval.episodes, "eval.rung_episodes": cfg.eval.rung_episodes,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -40,9 +41,10 @@ class EvalResult:
     step: int
     normalized: list[float]
     episode_seeds: list[int]  # first and last environment seed of the episodes (disjoint from the data's)
+    method: str = "mdd"  # "mdd" (the planner, under ``schedule``) or "bc"
 
     def summary(self) -> str:
-        return (f"{self.task} {self.schedule}: normalized {self.normalized_mean:.1f} ± {self.normalized_se:.1f} "
+        return (f"{self.task} {self.schedule or self.method}: normalized {self.normalized_mean:.1f} ± {self.normalized_se:.1f} "
                 f"(raw {self.raw_mean:.1f} ± {self.raw_se:.1f}; {self.episodes} episodes, "
                 f"step {self.step}, {self.seconds:.0f} s)")
 
@@ -70,14 +72,29 @@ def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | No
     return planner, state
 
 
+def load_policy(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | None = None,
+                device: str = "cpu") -> tuple[object, dict, Config]:
+    """The run's batched policy (the MCSS planner, or a BC network), its checkpoint and config."""
+    state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
+    if state.get("method", "mdd") == "bc":
+        from mdd.bc import BCPolicy
+
+        cfg = Config.from_dict(json.loads(state["config"]))
+        if cfg.train.threads > 0:
+            torch.set_num_threads(cfg.train.threads)
+        return BCPolicy(state, get_task(state["task"]), device), state, cfg
+    planner, state = load_planner(run_dir, seed, overrides, device)
+    return planner, state, planner.agent.cfg
+
+
 def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int = 0, num_envs: int | None = None,
              overrides: dict | None = None, progress: bool = True, track: bool = True) -> EvalResult:
-    planner, state = load_planner(run_dir, seed, overrides)
+    planner, state, cfg = load_policy(run_dir, seed, overrides)
     task = get_task(state["task"])
-    episodes = episodes or planner.agent.cfg.eval.episodes
+    episodes = episodes or cfg.eval.episodes
     ref = task.reference_scores()
     start = time.perf_counter()
-    raw = task.run_episodes(planner, episodes, seed=seed, num_envs=num_envs or planner.agent.cfg.plan.num_envs,
+    raw = task.run_episodes(planner, episodes, seed=seed, num_envs=num_envs or cfg.plan.num_envs,
                             progress=progress)
     normalized = np.asarray(ref.normalize(raw), dtype=float)
     result = EvalResult(
@@ -87,6 +104,7 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
         seconds=time.perf_counter() - start, seed=seed, step=int(state["step"]),
         normalized=[float(x) for x in normalized],
         episode_seeds=[episode_seed(seed, 0), episode_seed(seed, episodes - 1)],
+        method=state.get("method", "mdd"),
     )
     path = Path(run_dir) / EVAL_FILE
     tmp = path.with_name(path.name + ".partial")
@@ -99,4 +117,8 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
                                      "eval/raw_mean": result.raw_mean, "eval/episodes": episodes,
                                      "eval/seconds": result.seconds}, step=result.step,
                              artifacts=[str(path)])  # per-episode scores, for the report's bootstrap figures
+        # one copy per evaluated step too: a learning curve's earlier points keep their episodes
+        step_path = path.with_name(f"eval-step{result.step}.json")
+        shutil.copyfile(path, step_path)
+        tracking.log_to_run(run_id, {}, step=result.step, artifacts=[str(step_path)], artifact_dir="evals")
     return result

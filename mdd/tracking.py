@@ -30,7 +30,27 @@ def client(uri: str | None = None):
     if uri is None:
         uri = default_tracking_uri()
         mlflow.set_tracking_uri(uri)
+    _create_store_once(uri)
     return MlflowClient(tracking_uri=uri)
+
+
+_READY: set[str] = set()
+
+
+def _create_store_once(uri: str) -> None:
+    """MLflow creates (migrates) a SQLite store on first touch; two processes touching a fresh
+    store at once both try to create its tables and one fails. The first touch happens under a
+    file lock beside the store, so runs started together (``mdd-train`` twice, sweep workers) are safe."""
+    if not uri.startswith("sqlite:///") or uri in _READY:
+        return
+    from filelock import FileLock
+    from mlflow.tracking import MlflowClient
+
+    path = Path(uri[len("sqlite:///"):])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(path) + ".lock"):
+        MlflowClient(tracking_uri=uri).search_experiments(max_results=1)
+    _READY.add(uri)
 
 
 def _artifact_location(uri: str, experiment: str) -> str | None:
@@ -119,11 +139,13 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
 
 
 def log_to_run(run_id: str, values: dict[str, float], tags: dict[str, str] | None = None,
-               step: int | None = None, artifacts: list[str] | None = None) -> None:
+               step: int | None = None, artifacts: list[str] | None = None,
+               artifact_dir: str | None = None) -> None:
     """Add metrics (and tags, artifacts) to an existing run, e.g. an evaluation after training."""
     tracker = Tracker(run_id)
-    tracker.metrics(values, step=step)
+    if values:
+        tracker.metrics(values, step=step)
     if tags:
         tracker.tags(tags)
     for path in artifacts or []:
-        tracker.artifact(path)
+        tracker.artifact(path, artifact_dir)

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch.optim.lr_scheduler import CosineAnnealingLR, LambdaLR
 from tqdm.auto import tqdm
 
-from mdd import accel, checkpoint, tracking
+from mdd import accel, checkpoint, provenance, tracking
 from mdd.agent import Agent
 from mdd.config import Config
 from mdd.data.storage import Dataset
@@ -54,9 +54,11 @@ def _adam(params, lr: float, device: str) -> torch.optim.Adam:
 
 
 class Trainer:
-    """One iteration = one Adam step on each network, in ``train.precision``, networks compiled
+    """The planner's trainer. One iteration = one Adam step on each network, in ``train.precision``, networks compiled
     with ``train.compile``. Losses stay on the device; ``train_step`` returns them as 0-d tensors
     and nothing in an iteration waits on the host."""
+
+    method = "mdd"
 
     def __init__(self, task: Task, schedule: Schedule, cfg: Config, dataset: Dataset):
         self.task, self.schedule, self.cfg = task, schedule, cfg
@@ -86,6 +88,16 @@ class Trainer:
     @property
     def normalizer(self) -> Normalizer:
         return self.windows.normalizer
+
+    @property
+    def total_steps(self) -> int:
+        return self.cfg.train.steps
+
+    def lr(self) -> float:
+        return self.sched_planner.get_last_lr()[0]
+
+    def parameter_counts(self) -> dict[str, int]:
+        return self.agent.parameter_counts()
 
     def train_step(self) -> dict[str, torch.Tensor]:
         a, g = self.agent, self.generator
@@ -149,10 +161,22 @@ class Trainer:
         self.step = int(state["step"])
 
 
-def check_compatible(state: dict, task: Task, schedule: Schedule, where: str) -> None:
+def trainer_class(method: str):
+    """The trainer of a method: "mdd" (the planner) or "bc" (behaviour cloning)."""
+    from mdd.bc import METHOD as BC, BCTrainer
+
+    classes = {Trainer.method: Trainer, BC: BCTrainer}
+    if method not in classes:
+        raise CheckpointError(f"unknown method {method!r}: use one of {', '.join(classes)}")
+    return classes[method]
+
+
+def check_compatible(state: dict, task: Task, schedule: Schedule | None, where: str, method: str = "mdd") -> None:
     if state["task"] != task.name:
         raise CheckpointError(f"{where} was trained on task {state['task']}, not {task.name}")
-    if state["schedule"] != str(schedule):
+    if state.get("method", "mdd") != method:
+        raise CheckpointError(f"{where} holds a {state.get('method', 'mdd')} run, not {method}")
+    if schedule is not None and state["schedule"] != str(schedule):
         raise CheckpointError(f"{where} was trained with schedule {state['schedule']}, not {schedule}")
 
 
@@ -165,50 +189,63 @@ def _write_json(path: Path, data: dict) -> None:
 def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir: str | os.PathLike,
           resume: bool = False, profile: str = "custom", dataset_source: str = "", progress: bool = True,
           track: bool = True, stop_after: int | None = None, experiment: str | None = None,
-          parent_run_id: str | None = None, extra_tags: dict[str, str] | None = None) -> TrainResult:
+          parent_run_id: str | None = None, extra_tags: dict[str, str] | None = None,
+          method: str = "mdd") -> TrainResult:
     """Train into ``run_dir``.
 
     ``stop_after`` ends at that step with a checkpoint (a sweep's rungs, or a test's
     interruption); a later call with ``resume=True`` continues. ``experiment``,
     ``parent_run_id`` and ``extra_tags`` place the MLflow run (a sweep nests it under a trial).
+    ``method`` "bc" trains the behaviour-cloning baseline instead (``schedule`` is then unused).
     """
+    cls = trainer_class(method)
+    if cls is not Trainer:
+        schedule = None
     run_dir = Path(run_dir)
     ckpt_path = run_dir / checkpoint.NAME
     state = None
     if resume:
         state = checkpoint.load(ckpt_path)
-        check_compatible(state, task, schedule, f"checkpoint {ckpt_path}")
+        check_compatible(state, task, schedule, f"checkpoint {ckpt_path}", method)
         cfg = Config.from_dict(json.loads(state["config"]))
     elif ckpt_path.exists():
         raise CheckpointError(f"{run_dir} already holds a run: pass --resume to continue it, or another --out")
 
-    trainer = Trainer(task, schedule, cfg, dataset)
+    trainer = cls(task, schedule, cfg, dataset)
     mlflow_run_id = None
     if state is not None:
         trainer.load_state_dict(state)
         mlflow_run_id = state.get("mlflow_run_id") or None
     run_dir.mkdir(parents=True, exist_ok=True)
-    info = {"task": task.name, "schedule": str(schedule), "profile": profile, "dataset": dataset_source,
-            "dataset_generator": str(dataset.meta.get("generator", "user")), "config": cfg.to_dict()}
+    seconds_before = float(state.get("train_seconds", 0.0)) if state is not None else 0.0
+    label = str(schedule) if schedule is not None else method
+    info = {"task": task.name, "schedule": label, "method": method, "profile": profile, "dataset": dataset_source,
+            "dataset_generator": str(dataset.meta.get("generator", "user")),
+            "dataset_generator_version": str(dataset.meta.get("generator_version", "")),
+            "dataset_steps": len(dataset), "commit": provenance.commit(), "config": cfg.to_dict()}
 
-    params = {"task": task.name, "domain": task.domain, "schedule": str(schedule),
-              "jumps": json.dumps(list(schedule.jumps)), "horizon": schedule.horizon, "span": schedule.span,
+    params = {"task": task.name, "domain": task.domain, "schedule": label, "method": method,
               "profile": profile, "dataset": dataset_source, **cfg.flat()}
-    tags = {"mdd.task": task.name, "mdd.domain": task.domain, "mdd.schedule": str(schedule),
-            "mdd.profile": profile, "mdd.dataset_generator": info["dataset_generator"], **(extra_tags or {})}
-    total = cfg.train.steps
+    if schedule is not None:
+        params |= {"jumps": json.dumps(list(schedule.jumps)), "horizon": schedule.horizon, "span": schedule.span}
+    tags = {"mdd.task": task.name, "mdd.domain": task.domain, "mdd.schedule": label, "mdd.method": method,
+            "mdd.profile": profile, "mdd.dataset_generator": info["dataset_generator"],
+            "mdd.dataset_generator_version": info["dataset_generator_version"], "mdd.commit": info["commit"],
+            "mdd.machine": provenance.machine(),
+            "mdd.seed": str(cfg.train.seed), **(extra_tags or {})}
+    total = trainer.total_steps
     last = min(total, stop_after) if stop_after is not None else total
     start = time.perf_counter()
     losses: dict[str, float] = {}
-    with tracking.run(experiment or f"mdd/{task.name}", run_name=f"{task.name} {schedule}",
+    with tracking.run(experiment or f"mdd/{task.name}", run_name=f"{task.name} {label}",
                       run_id=mlflow_run_id, params=params, tags=tags, parent_run_id=parent_run_id,
                       enabled=track) as tracker:
         mlflow_run_id = tracker.run_id
         info["mlflow_run_id"] = mlflow_run_id
         _write_json(run_dir / RUN_FILE, info)
         if state is None:
-            tracker.metrics(trainer.agent.parameter_counts(), step=0)
-        bar = tqdm(total=total, initial=trainer.step, desc=f"train {task.name} {schedule}",
+            tracker.metrics(trainer.parameter_counts(), step=0)
+        bar = tqdm(total=total, initial=trainer.step, desc=f"train {task.name} {label}",
                    disable=not progress, mininterval=1.0)
         sums: dict[str, torch.Tensor] = {}
         counts: dict[str, int] = {}
@@ -219,13 +256,15 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
             bar.update(1)
             if trainer.step % cfg.train.log_every == 0 or trainer.step == last:
                 losses = {k: v.item() / counts[k] for k, v in sums.items()}  # the one host sync per interval
-                tracker.metrics(losses | {"lr/planner": trainer.sched_planner.get_last_lr()[0]}, step=trainer.step)
+                tracker.metrics(losses | {"lr": trainer.lr()}, step=trainer.step)
                 bar.set_postfix({k.split("/")[1]: f"{v:.3f}" for k, v in losses.items()})
                 sums, counts = {}, {}
             if trainer.step % cfg.train.checkpoint_every == 0 or trainer.step == last:
-                checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "",
-                                                    "dataset": dataset_source}), ckpt_path)
+                elapsed = seconds_before + time.perf_counter() - start
+                checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "", "dataset": dataset_source,
+                                                    "train_seconds": elapsed}), ckpt_path)
         bar.close()
         seconds = time.perf_counter() - start
-        tracker.metrics({"time/train_seconds": seconds}, step=trainer.step)
+        # cumulative over resumed pieces, so a learning curve's points carry their whole cost
+        tracker.metrics({"time/train_seconds": seconds_before + seconds}, step=trainer.step)
     return TrainResult(run_dir, trainer.step, losses, seconds, mlflow_run_id)

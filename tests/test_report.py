@@ -11,19 +11,32 @@ from mdd.report import tables
 from test_cli import one_line_error
 
 
-def _log_run(tmp_path, task, schedule, mean, se, episodes, steps=100, profile="cpu", generator="mdd.tasks.x"):
-    """A training run as mdd-train + mdd-eval leave it in the store."""
-    with tracking.run(f"mdd/{task}", params={"train.steps": steps},
+def _scores(mean, episodes, spread=3.0):
+    """Per-episode scores with the given mean: mean -/+ spread, alternating."""
+    return [mean + (spread if i % 2 else -spread) for i in range(episodes)]
+
+
+def _se(scores):
+    import numpy as np
+
+    return float(np.std(scores, ddof=1) / np.sqrt(len(scores)))
+
+
+def _log_run(tmp_path, task, schedule, mean, episodes, steps=100, profile="cpu", generator="mdd.tasks.x",
+             method="mdd", planned=None):
+    """A training run as mdd-train + mdd-eval leave it in the store; returns its ledger id (run@step)."""
+    planned = planned or steps
+    with tracking.run(f"mdd/{task}", params={"train.steps": planned, "bc.steps": planned},
                       tags={"mdd.task": task, "mdd.schedule": schedule, "mdd.profile": profile,
-                            "mdd.dataset_generator": generator}) as run:
+                            "mdd.dataset_generator": generator, "mdd.method": method}) as run:
         pass
-    scores = [mean] * episodes
+    scores = _scores(mean, episodes)
     path = tmp_path / f"{run.run_id}" / "eval.json"
     path.parent.mkdir(parents=True)
-    path.write_text(json.dumps({"normalized": scores}))
-    tracking.log_to_run(run.run_id, {"eval/normalized_mean": mean, "eval/normalized_se": se,
+    path.write_text(json.dumps({"normalized": scores, "step": steps, "seed": 0, "seconds": 1.0}))
+    tracking.log_to_run(run.run_id, {"eval/normalized_mean": mean, "eval/normalized_se": _se(scores),
                                      "eval/episodes": episodes}, step=steps, artifacts=[str(path)])
-    return run.run_id
+    return f"{run.run_id}@{steps}"
 
 
 @pytest.fixture()
@@ -31,12 +44,13 @@ def store(tmp_path, monkeypatch):
     uri = f"sqlite:///{tmp_path / 'fixture.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     ids = {
-        "umaze-dv": _log_run(tmp_path, "maze2d-umaze", "15x31", 90.0, 2.9, 20),
-        "medium-dv": _log_run(tmp_path, "maze2d-medium", "15x31", 70.0, 5.0, 10),
-        "medium-dv-2": _log_run(tmp_path, "maze2d-medium", "15x31", 80.0, 5.0, 30),
-        "umaze-17": _log_run(tmp_path, "maze2d-umaze", "17x31", 85.5, 3.0, 20),
-        "kp-mdd": _log_run(tmp_path, "kitchen-partial", "4x10,6x21", 50.0, 10.0, 4),
-        "partial-step": _log_run(tmp_path, "maze2d-large", "15x31", 99.0, 1.0, 5, steps=50),
+        "umaze-dv": _log_run(tmp_path, "maze2d-umaze", "15x31", 90.0, 20),
+        "medium-dv": _log_run(tmp_path, "maze2d-medium", "15x31", 70.0, 10),
+        "medium-dv-2": _log_run(tmp_path, "maze2d-medium", "15x31", 80.0, 30),
+        "umaze-17": _log_run(tmp_path, "maze2d-umaze", "17x31", 85.5, 20),
+        "kp-mdd": _log_run(tmp_path, "kitchen-partial", "4x10,6x21", 50.0, 4),
+        "partial-step": _log_run(tmp_path, "maze2d-large", "15x31", 99.0, 6, steps=50),
+        "umaze-bc": _log_run(tmp_path, "maze2d-umaze", "", 88.0, 20, steps=2000, method="bc"),
     }
     # a pruned trial's task run: evaluated at step 50 of 100, must not count
     with tracking.run("mdd/maze2d-large", params={"train.steps": 100},
@@ -44,6 +58,14 @@ def store(tmp_path, monkeypatch):
                             "mdd.dataset_generator": "mdd.tasks.x"}) as run:
         pass
     tracking.log_to_run(run.run_id, {"eval/normalized_mean": 1.0, "eval/episodes": 5}, step=50)
+    # a learning curve: one run evaluated at 50 and at 100 of its 100 steps
+    curve = _log_run(tmp_path, "maze2d-umaze", "5x31", 40.0, 10, steps=50, planned=100)
+    run_id = curve.split("@")[0]
+    path = tmp_path / run_id / "eval-step100.json"
+    path.write_text(json.dumps({"normalized": _scores(60.0, 10), "step": 100, "seed": 0, "seconds": 1.0}))
+    tracking.log_to_run(run_id, {"eval/normalized_mean": 60.0, "eval/episodes": 10}, step=100)
+    tracking.log_to_run(run_id, {}, step=100, artifacts=[str(path)], artifact_dir="evals")
+    ids["umaze-5-final"] = f"{run_id}@100"
     return uri, ids
 
 
@@ -75,20 +97,27 @@ def test_published_rows_reproduce_the_paper():
 def test_measured_cells_reproduce_the_store(store):
     uri, ids = store
     ms = tables.measured_runs(uri)
-    assert {m.run_id for m in ms} == set(ids.values())
+    assert {m.run_id for m in ms} == set(ids.values())  # the umaze-5 run's step-50 point is not finished
     t1 = tables.build_table1(ms)
     dv = _row(t1, "DV", note_has="100 steps")
     umaze = dv.cells["maze2d-umaze"]
-    assert (umaze.mean, umaze.se, umaze.episodes, umaze.seeds) == (90.0, pytest.approx(2.9), 20, 1)
-    assert umaze.run_ids == [ids["umaze-dv"]]
+    se = _se(_scores(90.0, 20))
+    assert (umaze.mean, umaze.se, umaze.episodes, umaze.seeds) == (90.0, pytest.approx(se), 20, 1)
+    assert umaze.run_ids == [ids["umaze-dv"]] and umaze.ci is None
     medium = dv.cells["maze2d-medium"]  # two seeds pooled, weighted by episodes
     assert medium.mean == pytest.approx((70 * 10 + 80 * 30) / 40) and medium.seeds == 2 and medium.episodes == 40
-    assert medium.se == pytest.approx(((5 * 10) ** 2 + (5 * 30) ** 2) ** 0.5 / 40)
+    assert medium.se == pytest.approx(((_se(_scores(70, 10)) * 10) ** 2 + (_se(_scores(80, 30)) * 30) ** 2) ** 0.5 / 40)
+    assert medium.ci is not None and 70.0 <= medium.ci[0] < medium.ci[1] <= 80.0  # bootstrap over the two seeds
     # missing cells stay missing: no large run finished 100 steps, so no average either
     assert dv.cells["maze2d-large"] is None and dv.cells["maze2d avg"] is None
     assert dv.cells["kitchen-partial"] is None
     md = tables.to_markdown(t1)
-    assert "90.0 ± 2.9 (n=20, 1 seed)" in md and tables.MISSING in md
+    assert f"90.0 ± {se:.1f} (n=20, 1 seed)" in md and tables.MISSING in md
+    # BC: its own row in every group of its data and profile; planner cells at or below it are marked
+    bc = _row(t1, "BC", note_has="100-step rows").cells["maze2d-umaze"]
+    assert bc.mean == 88.0 and not umaze.below_bc
+    assert _row(tables.build_table2(ms)["maze2d"], "DV-17", note_has="100 steps").cells["maze2d-umaze"].below_bc
+    assert tables.BELOW_BC_NOTE in tables.to_markdown(tables.build_table2(ms)["maze2d"])
     # the paper's schedule is Kitchen's MDD row
     assert _row(t1, "MDD", note_has="100 steps").cells["kitchen-partial"].mean == 50.0
     # the 50-step run is its own row, never pooled with the 100-step runs
@@ -109,12 +138,16 @@ def test_report_command_writes_tables_and_figures(store, tmp_path, capsys):
     out = tmp_path / "reports"
     assert report_main(["tables", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "**Table 1" in printed and "90.0 ± 2.9" in printed
+    assert "**Table 1" in printed and f"90.0 ± {_se(_scores(90.0, 20)):.1f}" in printed
     names = {p.name for p in out.iterdir()}
     for stem in ("table1", "table2-kitchen", "table2-maze2d"):
         assert {f"{stem}.md", f"{stem}.tex", f"{stem}.csv"} <= names
     assert {"schedules-maze2d.png", "schedules-maze2d.pdf", "sources.json"} <= names
     assert {"scores-maze2d.png", "scores-maze2d.pdf", "scores-kitchen.png"} <= names  # from the eval.json artifacts
+    assert {"learning-maze2d-umaze.png", "learning-maze2d-umaze.md", "learning-maze2d-umaze.csv"} <= names
+    curve = (out / "learning-maze2d-umaze.md").read_text()
+    assert "| 5x31, cpu profile, generated data, run of 100 steps | 50 | 40.0" in curve and "| 100 | 60.0" in curve
+    assert "| BC, cpu profile, generated data | — | 88.0" in curve
     assert not [n for n in names if n.startswith(".partial")]
     sources = json.loads((out / "sources.json").read_text())
     assert store[1]["umaze-dv"] in sources["runs"]
@@ -164,7 +197,7 @@ def test_artifacts_live_beside_the_local_store(store, tmp_path):
     from mlflow.tracking import MlflowClient
 
     uri, ids = store
-    run = MlflowClient(uri).get_run(ids["umaze-dv"])
+    run = MlflowClient(uri).get_run(ids["umaze-dv"].split("@")[0])
     assert run.info.artifact_uri.startswith((tmp_path / "mlartifacts").as_uri())
     assert list((tmp_path / "mlartifacts").rglob("eval.json"))
 
@@ -180,3 +213,36 @@ def test_ablations_runs_what_is_missing_then_nothing(tmp_path, monkeypatch, caps
     assert "Table 2 has every run" in capsys.readouterr().out
     t2 = tables.build_table2(tables.measured_runs(f"sqlite:///{tmp_path / 'abl.db'}"))["kitchen"]
     assert _row(t2, "DV-5", note_has="smoke").cells["kitchen avg"] is not None
+
+
+def test_ledger_round_trip_rebuilds_the_same_report(store, tmp_path, capsys):
+    """export copies every evaluated step once; tables --ledger prints what the store gives."""
+    from mdd.report import ledger
+
+    path = tmp_path / "runs.jsonl"
+    assert report_main(["export", "--ledger", str(path)]) == 0
+    assert "new records" in capsys.readouterr().out
+    records = ledger.read(path)
+    assert {r["id"] for r in records} >= set(store[1].values())
+    curve = [r for r in records if r["schedule"] == "5x31"]
+    assert sorted(r["steps"] for r in curve) == [50, 100] and all(r["planned_steps"] == 100 for r in curve)
+    assert report_main(["export", "--ledger", str(path)]) == 0
+    assert "0 new records" in capsys.readouterr().out and len(ledger.read(path)) == len(records)
+    assert report_main(["tables", "--out", str(tmp_path / "a"), "--no-figures"]) == 0
+    from_store = capsys.readouterr().out.split("wrote")[0]
+    assert report_main(["tables", "--ledger", str(path), "--out", str(tmp_path / "b"), "--no-figures"]) == 0
+    assert capsys.readouterr().out.split("wrote")[0] == from_store
+    assert json.loads((tmp_path / "b" / "sources.json").read_text())["ledger"] == str(path)
+
+
+def test_malformed_ledger_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "runs.jsonl"
+    bad.write_text('{"id": "x"}\n')
+    assert "runs.jsonl:1: ledger record lacks task" in one_line_error(
+        capsys, report_main(["tables", "--ledger", str(bad), "--out", str(tmp_path / "r")]))
+    bad.write_text("not json\n")
+    assert "runs.jsonl:1: not a JSON record" in one_line_error(
+        capsys, report_main(["tables", "--ledger", str(bad), "--out", str(tmp_path / "r")]))
+    assert "no results ledger" in one_line_error(
+        capsys, report_main(["tables", "--ledger", str(tmp_path / "none.jsonl"), "--out", str(tmp_path / "r")]))
+    assert not (tmp_path / "r").exists()

@@ -1,4 +1,4 @@
-"""`mdd-report tables`: tables (Markdown, LaTeX, CSV) and figures from the MLflow store."""
+"""`mdd-report tables`: tables (Markdown, LaTeX, CSV) and figures from a results ledger or an MLflow store."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 
 from mdd.errors import MddError
-from mdd.report import figures, tables
+from mdd.report import figures, learning, tables
 from mdd.tasks import domain_tasks
 
 SUFFIXES = (".md", ".tex", ".csv")
@@ -26,28 +26,10 @@ def store_uri(store: str | None) -> str:
     return uri
 
 
-class EpisodeScores:
-    """Per-episode normalized scores of runs, from the eval.json each evaluation attached
-    (downloaded once per run: rows often share runs)."""
-
-    def __init__(self, uri: str):
-        from mdd import tracking
-
-        self.client = tracking.client(uri)
-        self.cache: dict[str, list[float]] = {}
-
-    def of_run(self, run_id: str) -> list[float]:
-        if run_id not in self.cache:
-            with tempfile.TemporaryDirectory() as tmp:
-                try:
-                    path = self.client.download_artifacts(run_id, "eval.json", tmp)
-                    self.cache[run_id] = json.loads(Path(path).read_text()).get("normalized", [])
-                except Exception:  # evaluated before evaluations attached their scores
-                    self.cache[run_id] = []
-        return self.cache[run_id]
-
-    def __call__(self, run_ids: list[str]) -> list[float]:
-        return [x for rid in run_ids for x in self.of_run(rid)]
+def _write_learning(curve: "learning.Curve", stem: Path) -> list[Path]:
+    stem.with_suffix(".md").write_text(learning.to_markdown(curve))
+    learning.to_csv(curve, stem.with_suffix(".csv"))
+    return [stem.with_suffix(".md"), stem.with_suffix(".csv")]
 
 
 def _write_table(table: tables.Table, stem: Path) -> list[Path]:
@@ -57,9 +39,13 @@ def _write_table(table: tables.Table, stem: Path) -> list[Path]:
     return [stem.with_suffix(s) for s in SUFFIXES]
 
 
-def _figures(uri: str, t1: tables.Table, work: Path, sweeps: list[Path]) -> list[Path]:
+def _figures(measured: list[tables.Measurement], t1: tables.Table, work: Path, sweeps: list[Path]) -> list[Path]:
     out: list[Path] = []
-    episode_scores = EpisodeScores(uri)
+    by_id = {m.run_id: m.scores for m in measured}
+
+    def episode_scores(run_ids: list[str]) -> list[float]:
+        return [x for rid in run_ids for x in by_id.get(rid, [])]
+
     for domain in tables.DOMAINS:
         try:
             tasks = domain_tasks(domain)
@@ -96,14 +82,31 @@ def _figures(uri: str, t1: tables.Table, work: Path, sweeps: list[Path]) -> list
     return out
 
 
+def load_records(store: str | None = None, ledger_path: Path | None = None) -> tuple[list[dict], dict]:
+    """The records behind a report, and where they came from."""
+    from mdd.report import ledger
+
+    if ledger_path is not None:
+        records = ledger.read(ledger_path)
+        source = {"ledger": str(ledger_path)}
+        if not records:
+            raise MddError(f"the results ledger {ledger_path} holds no records")
+    else:
+        uri = store_uri(store)
+        records = ledger.from_store(uri)
+        source = {"mlflow_store": uri}
+        if not records:
+            raise MddError(f"the MLflow store at {uri} holds no evaluated runs: evaluate a run first "
+                           "(mdd-eval, or mdd-sweep which evaluates its trials)")
+    return records, source
+
+
 def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = None,
-          with_figures: bool = True) -> tuple[str, list[Path]]:
+          with_figures: bool = True, ledger_path: Path | None = None) -> tuple[str, list[Path]]:
     """Write every table and figure under ``out_dir``; returns the Markdown and the paths written."""
-    uri = store_uri(store)
-    measured = tables.measured_runs(uri)
-    if not measured:
-        raise MddError(f"the MLflow store at {uri} holds no evaluated runs: evaluate a run first "
-                       "(mdd-eval, or mdd-sweep which evaluates its trials)")
+    records, source = load_records(store, ledger_path)
+    every = tables.measurements(records, finished_only=False)
+    measured = [m for m in every if m.finished]
     t1 = tables.build_table1(measured)
     t2 = tables.build_table2(measured)
     if sweeps is None:
@@ -118,16 +121,21 @@ def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = N
         made = _write_table(t1, work / "table1")
         for domain, t in t2.items():
             made += _write_table(t, work / f"table2-{domain}")
+        curves = learning.curves(every)
+        for task, curve in curves.items():
+            made += _write_learning(curve, work / f"learning-{task}")
         if with_figures:
-            made += _figures(uri, t1, work, sweeps)
+            made += _figures(measured, t1, work, sweeps)
+            for task, curve in curves.items():
+                made += figures.learning_figure(curve, work / f"learning-{task}")
         (work / "sources.json").write_text(json.dumps(
-            {"mlflow_store": uri, "runs": sorted({m.run_id for m in measured}),
-             "published": tables.CITATION}, indent=1))
+            {**source, "runs": sorted({m.run_id for m in every}), "published": tables.CITATION}, indent=1))
         made.append(work / "sources.json")
         final = []
         for path in made:
             dest = out_dir / path.name
             shutil.move(str(path), dest)
             final.append(dest)
-    markdown = "\n".join([tables.to_markdown(t1), *[tables.to_markdown(t) for t in t2.values()]])
+    markdown = "\n".join([tables.to_markdown(t1), *[tables.to_markdown(t) for t in t2.values()],
+                          *[learning.to_markdown(c) for c in curves.values()]])
     return markdown, final

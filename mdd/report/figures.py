@@ -108,3 +108,26 @@ def sweep_figures(study, path_prefix: str | Path) -> list[Path]:
         except (RuntimeError, ValueError):  # e.g. every parameter constant across the trials
             plt.close("all")
     return out
+
+
+def learning_figure(curve, path: str | Path) -> list[Path]:
+    """Normalized score against training steps per series (error bars: the 95% interval over
+    seeds, else the episodes' s.e.), BC's level as a dashed line with its band."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for s in curve.series:
+        steps = sorted(s.points)
+        means = [s.points[k].mean for k in steps]
+        lo = [m - (s.points[k].ci[0] if s.points[k].ci else m - s.points[k].se) for k, m in zip(steps, means)]
+        hi = [(s.points[k].ci[1] if s.points[k].ci else m + s.points[k].se) - m for k, m in zip(steps, means)]
+        ax.errorbar(steps, means, yerr=[lo, hi], marker="o", capsize=3, label=s.label)
+    for i, (label, c) in enumerate(curve.bc.items()):
+        low, high = c.ci if c.ci else (c.mean - c.se, c.mean + c.se)
+        ax.axhline(c.mean, ls="--", color=f"C{len(curve.series) + i}", label=f"BC ({label})")
+        ax.axhspan(low, high, color=f"C{len(curve.series) + i}", alpha=0.15)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("normalized score")
+    ax.set_title(f"{curve.task}: learning curve")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return _save(fig, path)

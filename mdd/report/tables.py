@@ -1,11 +1,12 @@
 """The paper's Tables 1 and 2, rebuilt from measured runs beside the published numbers.
 
 Published rows are bundled data (``mdd/report/data``, transcribed from the paper). Measured
-rows come from the MLflow store: every training run carries ``mdd.task``, ``mdd.schedule``,
-``mdd.profile`` and ``mdd.dataset_generator`` tags, and its evaluation adds
-``eval/normalized_mean``, ``eval/normalized_se`` and ``eval/episodes``. A cell pools the runs of
-one (row, task): the episode-weighted mean and its standard error. A cell with no run is None
-and renders as an em dash.
+rows come from results-ledger records (``mdd.report.ledger``: read from the committed ledger,
+or made from an MLflow store's evaluated runs). A cell pools the finished runs of one (row,
+task): the mean over runs, with a 95% interval over training seeds (rliable's stratified
+bootstrap) when there are several and the episodes' standard error when there is one. Every
+measured group has a BC row (the behaviour-cloning floor on the same data and profile), and a
+planner cell that does not beat it is marked. A cell with no run is None and renders as an em dash.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ from mdd.tasks import domain_tasks, get_task
 CITATION = ("Mixed-Density Diffuser: Efficient Planning with Non-Uniform Temporal Resolution "
             "(Tables 1 and 2, as published)")
 MISSING = "—"
+BELOW_BC = "†"
+BELOW_BC_NOTE = (f"{BELOW_BC} the planner's mean does not beat the measured BC row of its data and profile "
+                 "(behaviour cloning on the same dataset, same evaluation protocol).")
 
 
 @dataclass
@@ -34,6 +38,8 @@ class Cell:
     seeds: int = 0
     run_ids: list[str] = field(default_factory=list)
     published: str | None = None  # a reported number exactly as the paper prints it
+    ci: tuple[float, float] | None = None  # 95% interval over seeds (two or more runs)
+    below_bc: bool = False
 
     def text(self) -> str:
         if self.published is not None:
@@ -41,7 +47,9 @@ class Cell:
         if self.se is None:
             return f"{self.mean:.1f}"
         seeds = f"{self.seeds} seed" + ("s" if self.seeds != 1 else "")
-        return f"{self.mean:.1f} ± {self.se:.1f} (n={self.episodes}, {seeds})"
+        spread = f"[{self.ci[0]:.1f}, {self.ci[1]:.1f}]" if self.ci else f"± {self.se:.1f}"
+        mark = f" {BELOW_BC}" if self.below_bc else ""
+        return f"{self.mean:.1f} {spread}{mark} (n={self.episodes}, {seeds})"
 
 
 @dataclass
@@ -138,49 +146,64 @@ def _columns(domains) -> list[str]:
 # -- measured runs ---------------------------------------------------------------------------
 @dataclass
 class Measurement:
-    run_id: str
+    run_id: str  # the ledger record's id (run@step)
     task: str
-    schedule: str
+    schedule: str  # "" for BC
     profile: str
     data: str  # "generated" or the user's dataset
     steps: int  # training steps behind the evaluation
     mean: float
     se: float
     episodes: int
+    method: str = "mdd"
+    seed: int = 0
+    planned: int = 0  # steps the run was configured for (steps < planned: evaluated part-way)
+    scores: list[float] = field(default_factory=list)  # per-episode normalized scores
+    train_seconds: float | None = None
+
+    @property
+    def finished(self) -> bool:
+        return self.steps >= self.planned
+
+    @classmethod
+    def from_record(cls, rec: dict) -> "Measurement":
+        scores = [float(x) for x in rec["normalized"]]
+        n = len(scores)
+        mean = sum(scores) / n if n else float("nan")
+        se = math.sqrt(sum((x - mean) ** 2 for x in scores) / (n - 1) / n) if n > 1 else 0.0
+        return cls(rec["id"], rec["task"], rec.get("schedule", ""), rec["profile"],
+                   _data_label(rec.get("data_generator", "user")), int(rec["steps"]), mean, se, n,
+                   rec["method"], int(rec["seed"]), int(rec["planned_steps"]), scores, rec.get("train_seconds"))
+
+
+def measurements(records: list[dict], finished_only: bool = True) -> list[Measurement]:
+    ms = [Measurement.from_record(r) for r in records]
+    return [m for m in ms if m.finished] if finished_only else ms
 
 
 def measured_runs(store: str | None = None) -> list[Measurement]:
-    """Every evaluated training run in the MLflow store."""
-    from mdd import tracking
+    """Every finished, evaluated training run in the MLflow store."""
+    from mdd.paths import default_tracking_uri
+    from mdd.report import ledger
 
-    client = tracking.client(store)
-    try:
-        experiments = client.search_experiments()
-    except Exception as exc:  # an unreachable or corrupt store
-        raise MddError(f"cannot read the MLflow store {store or tracking.client().tracking_uri}: {exc}") from None
-    ids = [e.experiment_id for e in experiments]
-    if not ids:
-        return []
-    out = []
-    for run in client.search_runs(ids, filter_string="metrics.`eval/normalized_mean` > -1e30", max_results=50_000):
-        tags, metrics = run.data.tags, run.data.metrics
-        if "mdd.task" not in tags:
-            continue
-        history = client.get_metric_history(run.info.run_id, "eval/normalized_mean")
-        steps = max((h.step for h in history if h.value == metrics["eval/normalized_mean"]), default=0)
-        planned = int(float(run.data.params.get("train.steps", steps)))
-        if steps < planned:  # evaluated part-way (a pruned sweep trial's rung): not a finished run
-            continue
-        out.append(Measurement(
-            run.info.run_id, tags["mdd.task"], tags.get("mdd.schedule", "?"), tags.get("mdd.profile", "?"),
-            _data_label(tags.get("mdd.dataset_generator", "user")), steps,
-            metrics["eval/normalized_mean"], metrics.get("eval/normalized_se", 0.0),
-            int(metrics.get("eval/episodes", 0))))
-    return out
+    return measurements(ledger.from_store(store or default_tracking_uri()))
 
 
 def _data_label(generator: str) -> str:
     return "generated" if generator.startswith("mdd.") else f"user ({generator})"
+
+
+def _seed_interval(ms: list[Measurement], reps: int = 2000) -> tuple[float, float] | None:
+    """95% stratified-bootstrap interval of the mean over runs (rliable; one stratum: the task)."""
+    if len(ms) < 2:
+        return None
+    import numpy as np
+    from rliable import library as rly
+
+    np.random.seed(0)  # rliable draws from numpy's global generator
+    per_run = np.asarray([[m.mean] for m in ms], float)
+    _, interval = rly.get_interval_estimates({"cell": per_run}, lambda x: np.array([x.mean()]), reps=reps)
+    return float(interval["cell"][0][0]), float(interval["cell"][1][0])
 
 
 def pool(ms: list[Measurement]) -> Cell | None:
@@ -189,7 +212,7 @@ def pool(ms: list[Measurement]) -> Cell | None:
     n = sum(max(m.episodes, 1) for m in ms)
     mean = sum(m.mean * max(m.episodes, 1) for m in ms) / n
     se = math.sqrt(sum((m.se * max(m.episodes, 1)) ** 2 for m in ms)) / n
-    return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms])
+    return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms], ci=_seed_interval(ms))
 
 
 def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: str) -> Row:
@@ -198,11 +221,35 @@ def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: 
 
 
 def _groups(ms: list[Measurement]) -> dict[tuple[str, str, int], list[Measurement]]:
-    """Runs comparable enough to share a row: same profile, data kind and training length."""
+    """Planner runs comparable enough to share a row: same profile, data kind and training length."""
     out: dict[tuple[str, str, int], list[Measurement]] = {}
     for m in ms:
-        out.setdefault((m.profile, m.data, m.steps), []).append(m)
+        if m.method == "mdd":
+            out.setdefault((m.profile, m.data, m.steps), []).append(m)
     return out
+
+
+def _bc_row(ms: list[Measurement], key: tuple[str, str, int], columns: list[str]) -> Row | None:
+    """The BC floor of a planner group: BC runs on the same data kind and profile (BC's own steps)."""
+    profile, data, planner_steps = key
+    bc = [m for m in ms if m.method == "bc" and m.profile == profile and m.data == data]
+    if not bc:
+        return None
+    steps = sorted({m.steps for m in bc})
+    row = _measured_row("BC", bc, columns, f"{data} data, {profile} profile, BC {'/'.join(map(str, steps))} steps "
+                                           f"(the floor of the {planner_steps}-step rows above)")
+    row.group = _note(key)
+    return row
+
+
+def _mark_below_bc(rows: list[Row], bc: Row | None) -> None:
+    if bc is None:
+        return
+    for row in rows:
+        for col, cell in row.cells.items():
+            floor = bc.cells.get(col)
+            if cell is not None and floor is not None and not col.endswith(" avg"):
+                cell.below_bc = cell.mean <= floor.mean
 
 
 def _note(key: tuple[str, str, int]) -> str:
@@ -256,19 +303,23 @@ def measured_rows_table1(ms: list[Measurement], columns: list[str]) -> list[Row]
                 chosen["best schedule"][domain] = best
         notes = {"DV": note, "MDD": note + "; " + (", ".join(mdd_labels) or "no MDD schedule measured"),
                  "best schedule": note + "; " + ", ".join(f"{d} {s}" for d, s in chosen["best schedule"].items())}
+        group_rows = []
         for method, picks in chosen.items():
             if method == "best schedule" and not picks:
                 continue
             picked = [m for m in group if picks.get(_domain_of(m.task)) == m.schedule]
             row = _measured_row(method, picked, columns, notes[method])
             row.group, row.schedules = note, picks
-            rows.append(row)
+            group_rows.append(row)
+        bc = _bc_row(ms, key, columns)
+        _mark_below_bc(group_rows, bc)
+        rows += group_rows + ([bc] if bc else [])
     return rows
 
 
 def build_table1(ms: list[Measurement]) -> Table:
     columns = _columns(DOMAINS)
-    table = Table("Table 1: normalized scores (mean ± s.e.)", columns,
+    table = Table("Table 1: normalized scores", columns,
                   published_table1() + measured_rows_table1(ms, columns))
     table.averages()
     return table
@@ -287,12 +338,16 @@ def build_table2(ms: list[Measurement]) -> dict[str, Table]:
         dom = [m for m in ms if _domain_of(m.task) == domain]
         for key, group in sorted(_groups(dom).items()):
             note = _note(key)
+            group_rows = []
             for j in (*jumps, Schedule.parse(dv).jumps[0]):
                 sched = str(Schedule.uniform(j, horizon))
-                rows.append(_measured_row(f"DV-{j}", [m for m in group if m.schedule == sched], columns, note))
+                group_rows.append(_measured_row(f"DV-{j}", [m for m in group if m.schedule == sched], columns, note))
             mdd_schedule = paper or best_schedule([m for m in group if m.schedule != dv], domain)
-            rows.append(_measured_row("MDD", [m for m in group if m.schedule == mdd_schedule], columns,
-                                      f"{note}; {mdd_schedule or 'no schedule measured'}"))
+            group_rows.append(_measured_row("MDD", [m for m in group if m.schedule == mdd_schedule], columns,
+                                            f"{note}; {mdd_schedule or 'no schedule measured'}"))
+            bc = _bc_row(dom, key, columns)
+            _mark_below_bc(group_rows, bc)
+            rows += group_rows + ([bc] if bc else [])
         table = Table(f"Table 2 ({domain}): uniform jumps DV-J against MDD", columns, rows)
         table.averages()
         tables[domain] = table
@@ -328,11 +383,17 @@ def to_markdown(table: Table) -> str:
         lines.append("| " + " | ".join([r.method, r.source, *cells, r.note]) + " |")
     if any(r.source == "reported" for r in table.rows):
         lines += ["", f"Reported rows: {CITATION}."]
+    if any(c is not None and c.below_bc for r in table.rows for c in r.cells.values()):
+        lines += ["", BELOW_BC_NOTE]
+    if any(c is not None and c.ci for r in table.rows for c in r.cells.values()):
+        lines += ["", "Measured cells: mean over runs with a 95% stratified-bootstrap interval over training seeds "
+                  "(rliable) where there are several, ± the episodes' standard error where there is one; n counts episodes."]
     return "\n".join(lines) + "\n"
 
 
 def _tex(s: str) -> str:
-    return s.replace("_", r"\_").replace("%", r"\%").replace("&", r"\&").replace("±", r"$\pm$")
+    return (s.replace("_", r"\_").replace("%", r"\%").replace("&", r"\&").replace("±", r"$\pm$")
+            .replace(BELOW_BC, r"$^\dagger$"))
 
 
 def to_latex(table: Table) -> str:

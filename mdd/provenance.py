@@ -1,0 +1,49 @@
+"""Where a result came from: the code's commit and the machine it ran on."""
+
+from __future__ import annotations
+
+import functools
+import platform
+import subprocess
+from pathlib import Path
+
+import mdd
+
+
+@functools.cache
+def commit() -> str:
+    """The git commit of this checkout (``+dirty`` with uncommitted changes to tracked files),
+    else the package version (an installed wheel has no history)."""
+    root = Path(mdd.__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "diff", "--quiet", "HEAD", "--", "mdd"],
+                               capture_output=True, timeout=10).returncode != 0
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return f"mdd {mdd.__version__}"
+
+
+@functools.cache
+def machine() -> str:
+    """CPU model and logical core count (and the GPU when torch sees one)."""
+    import os
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    text = f"{model}, {os.cpu_count()} cores"
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            text += f", {torch.cuda.get_device_name(0)}"
+    except Exception:  # a broken CUDA install must not stop a record
+        pass
+    return text

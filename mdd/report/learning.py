@@ -1,0 +1,87 @@
+"""Learning curves: normalized score against training steps, with the BC floor drawn in.
+
+A series is one (profile, data, schedule, planned length) of a task evaluated at two or more
+step counts (``mdd-train --eval-at``); each point pools that series' runs (training seeds) at
+one step, like a table cell.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mdd.report.tables import Cell, Measurement, pool
+
+
+@dataclass
+class Series:
+    label: str
+    points: dict[int, Cell]  # steps -> pooled cell
+    train_seconds: dict[int, float]  # steps -> mean training wall time to that step
+
+
+@dataclass
+class Curve:
+    task: str
+    series: list[Series] = field(default_factory=list)
+    bc: dict[str, Cell] = field(default_factory=dict)  # "profile / data" -> BC's pooled cell
+
+
+def _series_label(m: Measurement) -> str:
+    return f"{m.schedule}, {m.profile} profile, {m.data} data, run of {m.planned} steps"
+
+
+def curves(ms: list[Measurement]) -> dict[str, Curve]:
+    out: dict[str, Curve] = {}
+    for task in sorted({m.task for m in ms}):
+        planner = [m for m in ms if m.task == task and m.method == "mdd"]
+        keys = sorted({(m.profile, m.data, m.schedule, m.planned) for m in planner})
+        series = []
+        for key in keys:
+            runs = [m for m in planner if (m.profile, m.data, m.schedule, m.planned) == key]
+            steps = sorted({m.steps for m in runs})
+            if len(steps) < 2:
+                continue
+            at = {s: [m for m in runs if m.steps == s] for s in steps}
+            seconds = {s: sum(m.train_seconds for m in v) / len(v) for s, v in at.items()
+                       if all(m.train_seconds is not None for m in v)}
+            series.append(Series(_series_label(runs[0]), {s: pool(v) for s, v in at.items()}, seconds))
+        if not series:
+            continue
+        curve = Curve(task, series)
+        for profile, data in sorted({(m.profile, m.data) for m in planner}):
+            bc = [m for m in ms if m.task == task and m.method == "bc" and m.finished
+                  and m.profile == profile and m.data == data]
+            if bc:
+                curve.bc[f"{profile} profile, {data} data"] = pool(bc)
+        out[task] = curve
+    return out
+
+
+def _spread(c: Cell) -> str:
+    return f"[{c.ci[0]:.1f}, {c.ci[1]:.1f}]" if c.ci else f"± {c.se:.1f}"
+
+
+def to_markdown(curve: Curve) -> str:
+    lines = [f"**Learning curve: {curve.task}** (normalized score against training steps)", "",
+             "| series | steps | score | episodes | seeds | training wall time (s) |", "|---|---|---|---|---|---|"]
+    for s in curve.series:
+        for steps, c in s.points.items():
+            secs = f"{s.train_seconds[steps]:.0f}" if steps in s.train_seconds else "—"
+            lines.append(f"| {s.label} | {steps} | {c.mean:.1f} {_spread(c)} | {c.episodes} | {c.seeds} | {secs} |")
+    for label, c in curve.bc.items():
+        lines.append(f"| BC, {label} | — | {c.mean:.1f} {_spread(c)} | {c.episodes} | {c.seeds} | — |")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(curve: Curve, path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "series", "steps", "mean", "se", "ci_low", "ci_high", "episodes", "seeds",
+                    "train_seconds", "run_ids"])
+        rows = [(s.label, steps, c, s.train_seconds.get(steps, "")) for s in curve.series for steps, c in s.points.items()]
+        rows += [(f"BC, {label}", "", c, "") for label, c in curve.bc.items()]
+        for label, steps, c, secs in rows:
+            w.writerow([curve.task, label, steps, c.mean, c.se, *(c.ci or ("", "")), c.episodes, c.seeds, secs,
+                        " ".join(c.run_ids)])
