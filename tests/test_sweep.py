@@ -36,6 +36,12 @@ def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path):
     dv = next(r for r in rows if r["reference"] == "DV")
     assert dv["vs_dv"] == 0.0
     assert all("maze2d-umaze" in r["scores"] for r in rows)
+    for r in rows:  # per-episode scores kept, so the ranking carries a bootstrap interval when there are 2+
+        episodes = r["scores"]["maze2d-umaze"]["normalized"]
+        assert len(episodes) == r["scores"]["maze2d-umaze"]["episodes"]
+        assert (r["ci"] is None) == (len(episodes) < 2)
+        if r["ci"]:
+            assert r["ci"][0] <= r["score"] <= r["ci"][1]
     # Every trial trained in its own directory with a checkpoint per task and seed.
     for t in finished:
         assert (tmp_path / "sweep" / "trials" / f"{t.number:04d}" / "maze2d-umaze" / "seed0" / "checkpoint.pt").exists()

@@ -396,11 +396,28 @@ def ranked(study: optuna.Study) -> list[dict]:
             best[s] = t
     rows = []
     for rank, t in enumerate(sorted(best.values(), key=lambda t: -t.value), 1):
+        scores = t.user_attrs.get("scores") or {}
         rows.append({"rank": rank, "schedule": t.user_attrs["schedule"], "score": t.value,
                      "se": t.user_attrs.get("se", 0.0), "vs_dv": None if dv is None else t.value - dv,
                      "reference": t.user_attrs.get("reference", ""), "trial": t.number,
-                     "scores": t.user_attrs.get("scores", {})})
+                     "scores": scores, "ci": _interval(scores)})
     return rows
+
+
+def _interval(scores: dict[str, dict]) -> tuple[float, float] | None:
+    """95% stratified-bootstrap interval (rliable) of the mean over tasks, episodes as runs."""
+    per_task = [s.get("normalized") for s in scores.values()]
+    if not per_task or not all(per_task) or min(len(v) for v in per_task) < 2:
+        return None
+    import numpy as np
+    from rliable import library as rly
+    from rliable import metrics
+
+    n = min(len(v) for v in per_task)
+    matrix = np.stack([np.asarray(v[:n], float) for v in per_task], axis=1)
+    np.random.seed(0)  # rliable draws from numpy's global generator
+    _, ci = rly.get_interval_estimates({"t": matrix}, lambda x: np.array([metrics.aggregate_mean(x)]), reps=2000)
+    return float(ci["t"][0][0]), float(ci["t"][1][0])
 
 
 def failed_trials(study: optuna.Study) -> list[tuple[int, str, str]]:
@@ -423,9 +440,13 @@ def _summary_metrics(study, parent) -> None:
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = [f"{'rank':>4}  {'schedule':<28} {'score':>14}  {'vs DV':>7}  note",
-             f"{'-' * 4}  {'-' * 28} {'-' * 14}  {'-' * 7}  ----"]
+    lines = [f"{'rank':>4}  {'schedule':<28} {'score':>14}  {'95% interval':>16}  {'vs DV':>7}  note",
+             f"{'-' * 4}  {'-' * 28} {'-' * 14}  {'-' * 16}  {'-' * 7}  ----"]
     for r in rows:
         vs = "" if r["vs_dv"] is None else f"{r['vs_dv']:+7.1f}"
-        lines.append(f"{r['rank']:>4}  {r['schedule']:<28} {r['score']:7.1f} ± {r['se']:4.1f}  {vs:>7}  {r['reference']}")
+        ci = r.get("ci")
+        interval = f"[{ci[0]:6.1f}, {ci[1]:6.1f}]" if ci else ""
+        lines.append(f"{r['rank']:>4}  {r['schedule']:<28} {r['score']:7.1f} ± {r['se']:4.1f}  {interval:>16}  {vs:>7}  "
+                     f"{r['reference']}")
+    lines.append("score: mean normalized score ± s.e. over episodes; interval: 95% stratified bootstrap (rliable)")
     return "\n".join(lines)

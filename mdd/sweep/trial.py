@@ -57,7 +57,7 @@ class TrialResult:
     pruned: bool
     value: float  # mean normalized score over the domain's tasks (the last rung's, if pruned)
     se: float
-    scores: dict[str, dict[str, float]]  # task -> {"mean", "se", "episodes"}
+    scores: dict[str, dict]  # task -> {"mean", "se", "episodes", "normalized" (per episode)}
     rung: int
     seconds: float
     run_id: str | None
@@ -75,7 +75,8 @@ def _summaries(per_task: dict[str, list[float]]) -> tuple[float, float, dict[str
     for name, values in per_task.items():
         x = np.asarray(values, float)
         se = float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
-        scores[name] = {"mean": float(x.mean()), "se": se, "episodes": len(x)}
+        scores[name] = {"mean": float(x.mean()), "se": se, "episodes": len(x),
+                        "normalized": [float(v) for v in x]}  # per episode: the ranking's intervals
     means = [s["mean"] for s in scores.values()]
     se = math.sqrt(sum(s["se"] ** 2 for s in scores.values())) / len(scores)
     return float(np.mean(means)), se, scores
