@@ -148,6 +148,25 @@ PROFILES: dict[str, dict[str, Any]] = {
         "plan.num_envs": 20,
         "eval.episodes": 20,
     },
+    # The quickstart: the cpu profile's networks for 2,000 steps on a 100k-step dataset, one thread
+    # per run so two sweep workers share 2 cores; minutes, and it learns (README).
+    "quick": {
+        "data.size": 100_000,
+        "planner.d_model": 128,
+        "planner.lr": 3e-4,
+        "planner.ema": 0.999,
+        "critic.d_model": 128,
+        "train.steps": 2000,
+        "train.batch_size": 64,
+        "train.threads": 1,
+        "train.log_every": 100,
+        "train.checkpoint_every": 500,
+        "plan.candidates": 16,
+        "plan.sampling_steps": 10,
+        "plan.num_envs": 10,
+        "eval.episodes": 10,
+        "eval.rung_episodes": 5,
+    },
     "smoke": {
         "data.size": 20_000,
         "planner.d_model": 32,

@@ -144,3 +144,19 @@ def test_a_schedule_measured_before_is_not_trained_again(tmp_path):
     assert len(dupes) == 2 and all(t.value == study.trials[0].value for t in dupes)
     assert sum("duplicate of trial 0" in line for line in lines) == 2
     assert not (tmp_path / "sweep" / "trials" / "0001").exists()
+
+
+def test_heartbeat_names_running_trials_and_their_rungs():
+    import time
+
+    import optuna
+
+    from mdd.sweep.runner import _Heartbeat
+
+    study = optuna.create_study(direction="maximize")
+    trial = study.ask()
+    trial.report(5.0, 0)
+    lines = []
+    beat = _Heartbeat(lines.append, every=0.0)
+    beat.tick(study, {trial.number: (trial, "15x31", time.perf_counter() - 61)})
+    assert lines == ["    running: trial 0 15x31 1:01 (rung 1: 5.0)"]

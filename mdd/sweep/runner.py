@@ -304,6 +304,7 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
     """Keep ``opts.workers`` trials in flight until ``opts.trials`` have finished."""
     tasks = [t.name for t in opts.domain_tasks()]
     resamples = 0
+    heartbeat = _Heartbeat(echo)
     while True:
         while len(_finished(study)) + len(running) < opts.trials and len(running) < opts.workers:
             trial = study.ask()
@@ -344,10 +345,33 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             executor.submit(spec)
         if not running:
             return
-        for number, outcome in executor.poll():
+        results = executor.poll()
+        for number, outcome in results:
             trial, schedule, _ = running.pop(number)
             _record(study, trial, schedule, outcome, echo)
             _echo_best(study, echo)
+        if running and not results:
+            heartbeat.tick(study, running)
+
+
+class _Heartbeat:
+    """A line every ``every`` seconds while trials run: which, for how long, their rung scores so far."""
+
+    def __init__(self, echo, every: float = 60.0):
+        self.echo, self.every, self.last = echo, every, time.perf_counter()
+
+    def tick(self, study, running) -> None:
+        now = time.perf_counter()
+        if now - self.last < self.every:
+            return
+        self.last = now
+        values = {t.number: t.intermediate_values for t in study.get_trials(deepcopy=False) if t.number in running}
+        parts = []
+        for number, (_, schedule, started) in sorted(running.items()):
+            minutes, seconds = divmod(int(now - started), 60)
+            rungs = ", ".join(f"rung {k + 1}: {v:.1f}" for k, v in sorted(values.get(number, {}).items()))
+            parts.append(f"trial {number} {schedule} {minutes}:{seconds:02d}" + (f" ({rungs})" if rungs else ""))
+        self.echo("    running: " + "; ".join(parts))
 
 
 def _completed_schedule(study, schedule: str):
