@@ -133,6 +133,10 @@ class Config:
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
+        # DV's integer-truncated token positions ("dv") plateau at this budget (maze2d-umaze: 57 at
+        # 2k, 5k and 10k steps, the plans jump to a far state at token 1); the full sinusoid
+        # reaches 90 at 2k steps (README, "The cpu profile").
+        "planner.time_embedding": "index",
         "planner.d_model": 128,
         "planner.lr": 3e-4,
         "planner.ema": 0.999,
@@ -151,6 +155,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     # The quickstart: the cpu profile's networks for 2,000 steps on a 100k-step dataset, one thread
     # per run so two sweep workers share 2 cores; minutes, and it learns (README).
     "quick": {
+        "planner.time_embedding": "index",
         "data.size": 100_000,
         "planner.d_model": 128,
         "planner.lr": 3e-4,

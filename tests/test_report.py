@@ -25,8 +25,13 @@ def _se(scores):
 def _log_run(tmp_path, task, schedule, mean, episodes, steps=100, profile="cpu", generator="mdd.tasks.x",
              method="mdd", planned=None):
     """A training run as mdd-train + mdd-eval leave it in the store; returns its ledger id (run@step)."""
+    from mdd.config import resolve
+    from mdd.tasks import get_task
+
     planned = planned or steps
-    with tracking.run(f"mdd/{task}", params={"train.steps": planned, "bc.steps": planned},
+    cfg = resolve(profile, get_task(task).overrides_for(profile))
+    params = {**cfg.flat(), "train.steps": planned, "bc.steps": planned}  # as mdd-train logs them
+    with tracking.run(f"mdd/{task}", params=params,
                       tags={"mdd.task": task, "mdd.schedule": schedule, "mdd.profile": profile,
                             "mdd.dataset_generator": generator, "mdd.method": method}) as run:
         pass
@@ -125,6 +130,27 @@ def test_measured_cells_reproduce_the_store(store):
     t2 = tables.build_table2(ms)["maze2d"]
     assert _row(t2, "DV-17", note_has="100 steps").cells["maze2d-umaze"].mean == 85.5
     assert _row(t2, "DV-25", note_has="100 steps").cells["maze2d-umaze"] is None
+
+
+def test_runs_of_another_variant_get_their_own_row(store, tmp_path):
+    """A run with a setting changed from its profile's is not pooled with the profile's runs."""
+    from mdd import tracking as tr
+    from mdd.config import resolve
+
+    params = {**resolve("cpu").flat(), "train.steps": 100, "planner.time_embedding": "dv"}
+    with tr.run("mdd/maze2d-umaze", params=params, tags={"mdd.task": "maze2d-umaze", "mdd.schedule": "15x31",
+                                                         "mdd.profile": "cpu", "mdd.dataset_generator": "mdd.x"}) as run:
+        pass
+    path = tmp_path / "variant" / "eval.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps({"normalized": _scores(10.0, 4), "step": 100, "seed": 0}))
+    tr.log_to_run(run.run_id, {"eval/normalized_mean": 10.0}, step=100, artifacts=[str(path)])
+    ms = tables.measured_runs(store[0])
+    assert {m.variant for m in ms} == {"", "planner.time_embedding=dv"}
+    t1 = tables.build_table1(ms)
+    assert _row(t1, "DV", note_has="100 steps, planner.time_embedding=dv").cells["maze2d-umaze"].mean == 10.0
+    plain = [r for r in t1.rows if r.method == "DV" and r.note == "generated data, cpu profile, 100 steps"]
+    assert len(plain) == 1 and plain[0].cells["maze2d-umaze"].mean == 90.0
 
 
 def test_latex_bolds_the_best_and_shades_averages():

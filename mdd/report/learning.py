@@ -29,17 +29,18 @@ class Curve:
 
 
 def _series_label(m: Measurement) -> str:
-    return f"{m.schedule}, {m.profile} profile, {m.data} data, run of {m.planned} steps"
+    return (f"{m.schedule}, {m.profile} profile, {m.data} data, run of {m.planned} steps"
+            + (f", {m.variant}" if m.variant else ""))
 
 
 def curves(ms: list[Measurement]) -> dict[str, Curve]:
     out: dict[str, Curve] = {}
     for task in sorted({m.task for m in ms}):
         planner = [m for m in ms if m.task == task and m.method == "mdd"]
-        keys = sorted({(m.profile, m.data, m.schedule, m.planned) for m in planner})
+        keys = sorted({(m.profile, m.data, m.schedule, m.planned, m.variant) for m in planner})
         series = []
         for key in keys:
-            runs = [m for m in planner if (m.profile, m.data, m.schedule, m.planned) == key]
+            runs = [m for m in planner if (m.profile, m.data, m.schedule, m.planned, m.variant) == key]
             steps = sorted({m.steps for m in runs})
             if len(steps) < 2:
                 continue
@@ -52,7 +53,7 @@ def curves(ms: list[Measurement]) -> dict[str, Curve]:
         curve = Curve(task, series)
         for profile, data in sorted({(m.profile, m.data) for m in planner}):
             bc = [m for m in ms if m.task == task and m.method == "bc" and m.finished
-                  and m.profile == profile and m.data == data]
+                  and m.profile == profile and m.data == data and not m.variant]
             if bc:
                 curve.bc[f"{profile} profile, {data} data"] = pool(bc)
         out[task] = curve

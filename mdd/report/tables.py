@@ -160,6 +160,7 @@ class Measurement:
     planned: int = 0  # steps the run was configured for (steps < planned: evaluated part-way)
     scores: list[float] = field(default_factory=list)  # per-episode normalized scores
     train_seconds: float | None = None
+    variant: str = ""  # settings that differ from the profile's for the task, e.g. "planner.time_embedding=dv"
 
     @property
     def finished(self) -> bool:
@@ -173,7 +174,36 @@ class Measurement:
         se = math.sqrt(sum((x - mean) ** 2 for x in scores) / (n - 1) / n) if n > 1 else 0.0
         return cls(rec["id"], rec["task"], rec.get("schedule", ""), rec["profile"],
                    _data_label(rec.get("data_generator", "user")), int(rec["steps"]), mean, se, n,
-                   rec["method"], int(rec["seed"]), int(rec["planned_steps"]), scores, rec.get("train_seconds"))
+                   rec["method"], int(rec["seed"]), int(rec["planned_steps"]), scores, rec.get("train_seconds"),
+                   variant(rec))
+
+
+# What a variant ignores: how a run was executed and logged, its length (a group's own key),
+# and the sections the other method does not use.
+_NOT_VARIANT = {"train.seed", "train.threads", "train.device", "train.gpus", "train.log_every",
+                "train.checkpoint_every", "train.steps", "train.compile", "plan.compile", "plan.num_envs",
+                "eval.episodes", "eval.rung_episodes", "bc.steps"}
+_METHOD_SECTIONS = {"mdd": {"data", "planner", "critic", "invdyn", "train", "plan"}, "bc": {"data", "bc", "train"}}
+
+
+def variant(rec: dict) -> str:
+    """The record's settings that differ from its profile's (with the task's adjustments), as
+    ``key=value`` joined by spaces; "" for a run of the profile as it stands. Runs of different
+    variants never share a table row or a learning-curve series."""
+    from mdd.config import PROFILES, resolve
+
+    config = rec.get("config")
+    if not config or rec.get("profile") not in PROFILES:
+        return ""
+    try:
+        task = get_task(rec["task"])
+        base = resolve(rec["profile"], task.overrides_for(rec["profile"])).to_dict()
+    except MddError:
+        return ""
+    sections = _METHOD_SECTIONS.get(rec.get("method", "mdd"), set(base))
+    diffs = [f"{s}.{k}={v}" for s, sec in sorted(config.items()) if s in sections for k, v in sorted(sec.items())
+             if f"{s}.{k}" not in _NOT_VARIANT and base.get(s, {}).get(k, v) != v]
+    return " ".join(diffs)
 
 
 def measurements(records: list[dict], finished_only: bool = True) -> list[Measurement]:
@@ -220,19 +250,20 @@ def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: 
     return Row(method, "measured", cells, note)
 
 
-def _groups(ms: list[Measurement]) -> dict[tuple[str, str, int], list[Measurement]]:
-    """Planner runs comparable enough to share a row: same profile, data kind and training length."""
-    out: dict[tuple[str, str, int], list[Measurement]] = {}
+def _groups(ms: list[Measurement]) -> dict[tuple[str, str, int, str], list[Measurement]]:
+    """Planner runs comparable enough to share a row: same profile, data kind, training length and variant."""
+    out: dict[tuple[str, str, int, str], list[Measurement]] = {}
     for m in ms:
         if m.method == "mdd":
-            out.setdefault((m.profile, m.data, m.steps), []).append(m)
+            out.setdefault((m.profile, m.data, m.steps, m.variant), []).append(m)
     return out
 
 
-def _bc_row(ms: list[Measurement], key: tuple[str, str, int], columns: list[str]) -> Row | None:
-    """The BC floor of a planner group: BC runs on the same data kind and profile (BC's own steps)."""
-    profile, data, planner_steps = key
-    bc = [m for m in ms if m.method == "bc" and m.profile == profile and m.data == data]
+def _bc_row(ms: list[Measurement], key: tuple[str, str, int, str], columns: list[str]) -> Row | None:
+    """The BC floor of a planner group: BC runs of the profile's own BC settings on the same data
+    kind and profile (BC's own steps)."""
+    profile, data, planner_steps, _ = key
+    bc = [m for m in ms if m.method == "bc" and m.profile == profile and m.data == data and not m.variant]
     if not bc:
         return None
     steps = sorted({m.steps for m in bc})
@@ -252,9 +283,9 @@ def _mark_below_bc(rows: list[Row], bc: Row | None) -> None:
                 cell.below_bc = cell.mean <= floor.mean
 
 
-def _note(key: tuple[str, str, int]) -> str:
-    profile, data, steps = key
-    return f"{data} data, {profile} profile, {steps} steps"
+def _note(key: tuple[str, str, int, str]) -> str:
+    profile, data, steps, variant = key
+    return f"{data} data, {profile} profile, {steps} steps" + (f", {variant}" if variant else "")
 
 
 def _domain_of(task: str) -> str | None:
