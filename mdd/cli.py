@@ -245,6 +245,8 @@ def sweep_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--storage", default=None, help="Optuna storage URL (default: SQLite in the sweep directory)")
     parser.add_argument("--seed", type=int, default=0, help="sampler seed")
     parser.add_argument("--episodes", type=int, default=None, help="final evaluation episodes per task")
+    parser.add_argument("--rungs", type=int, default=None,
+                        help="training pieces per trial, evaluated in between for pruning (default: the space's; 1: none)")
     for flag, help_ in (("--jump-low", "smallest K"), ("--jump-high", "largest K"),
                         ("--segments-min", "fewest segments"), ("--segments-max", "most segments"),
                         ("--span-min", "shortest span"), ("--span-max", "longest span")):
@@ -264,7 +266,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
         space = space_for(args.domain, args.space).with_overrides(
             profile=args.profile, episodes=args.episodes, jump_low=args.jump_low, jump_high=args.jump_high,
             min_segments=args.segments_min, max_segments=args.segments_max, span_min=args.span_min,
-            span_max=args.span_max)
+            span_max=args.span_max, rungs=args.rungs)
         overrides = parse_set_args(args.set)
         cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **overrides})
         for task in tasks:

@@ -160,3 +160,12 @@ def test_heartbeat_names_running_trials_and_their_rungs():
     beat = _Heartbeat(lines.append, every=0.0)
     beat.tick(study, {trial.number: (trial, "15x31", time.perf_counter() - 61)})
     assert lines == ["    running: trial 0 15x31 1:01 (rung 1: 5.0)"]
+
+
+def test_rungs_flag_is_checked(capsys, tmp_path):
+    from mdd.cli import sweep_main
+
+    from test_cli import one_line_error
+
+    err = one_line_error(capsys, sweep_main(["maze2d", "--rungs", "0", "--out", str(tmp_path / "s")]))
+    assert "fidelity.rungs" in err and not (tmp_path / "s").exists()

@@ -39,12 +39,16 @@ def _write_table(table: tables.Table, stem: Path) -> list[Path]:
     return [stem.with_suffix(s) for s in SUFFIXES]
 
 
-def _figures(measured: list[tables.Measurement], t1: tables.Table, work: Path, sweeps: list[Path]) -> list[Path]:
+def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str, tables.Table], work: Path,
+             sweeps: list[Path]) -> list[Path]:
     out: list[Path] = []
-    by_id = {m.run_id: m.scores for m in measured}
+    by_id = {m.run_id: m for m in measured}
 
     def episode_scores(run_ids: list[str]) -> list[float]:
-        return [x for rid in run_ids for x in by_id.get(rid, [])]
+        return [x for rid in run_ids for x in (by_id[rid].scores if rid in by_id else [])]
+
+    def seed_means(run_ids: list[str]) -> list[float]:
+        return [by_id[rid].mean for rid in run_ids if rid in by_id]
 
     for domain in tables.DOMAINS:
         try:
@@ -56,21 +60,27 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, work: Path, s
         if tasks[0].paper_schedule:
             schedules["MDD (paper)"] = tasks[0].paper_schedule
         rows = [r for r in t1.rows if r.source == "measured" and any(r.cells.get(n) for n in names)]
+        dv_label = f"DV-{tasks[0].dv_stride}"  # Table 2's DV-J rows, less the one that is Table 1's DV
+        rows += [r for r in (t2[domain].rows if domain in t2 else []) if r.source == "measured"
+                 and r.method.startswith("DV-") and r.method != dv_label and any(r.cells.get(n) for n in names)]
         for row in rows:
             if row.method == "best schedule" and domain in row.schedules:
                 schedules["best measured"] = row.schedules[domain]
         # The bootstrap needs the same tasks in every row: those of the first DV row (else the first row).
         base = next((r for r in rows if r.method == "DV"), rows[0] if rows else None)
         common = [n for n in names if base is not None and base.cells.get(n)]
+        kept = [r for r in rows if common and all(r.cells.get(n) for n in common)]
+        # Seeds are the bootstrap's runs when every row has two or more per task, else episodes are.
+        by_seed = bool(kept) and all(len(r.cells[n].run_ids) >= 2 for r in kept for n in common)
         per_row: dict[str, dict[str, list[float]]] = {}
-        for row in rows:
-            if not all(row.cells.get(n) for n in common):
-                continue
-            scores = {n: episode_scores(row.cells[n].run_ids) for n in common}
-            if common and all(scores.values()):
+        for row in kept:
+            scores = {n: (seed_means if by_seed else episode_scores)(row.cells[n].run_ids) for n in common}
+            if all(scores.values()):
                 per_row[f"{row.method} ({row.group})"] = scores
         if per_row:
-            out += figures.score_intervals(per_row, work / f"scores-{domain}", f"{domain} ({', '.join(common)})")
+            unit = "training seeds" if by_seed else "episodes"
+            out += figures.score_intervals(per_row, work / f"scores-{domain}",
+                                           f"{domain} ({', '.join(common)}; runs = {unit})")
         out += figures.schedule_diagram(schedules, work / f"schedules-{domain}", title=f"{domain} schedules")
     import optuna
 
@@ -125,7 +135,7 @@ def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = N
         for task, curve in curves.items():
             made += _write_learning(curve, work / f"learning-{task}")
         if with_figures:
-            made += _figures(measured, t1, work, sweeps)
+            made += _figures(measured, t1, t2, work, sweeps)
             for task, curve in curves.items():
                 made += figures.learning_figure(curve, work / f"learning-{task}")
         (work / "sources.json").write_text(json.dumps(
