@@ -174,6 +174,8 @@ def test_report_command_writes_tables_and_figures(store, tmp_path, capsys):
     curve = (out / "learning-maze2d-umaze.md").read_text()
     assert "| 5x31, cpu profile, generated data, run of 100 steps | 50 | 40.0" in curve and "| 100 | 60.0" in curve
     assert "| BC, cpu profile, generated data | — | 88.0" in curve
+    assert "| 15x31, cpu profile, generated data, run of 100 steps | 100 | 90.0" in curve  # DV's budget, a point
+    assert "17x31" not in curve  # other schedules' single finished runs are table cells only
     assert not [n for n in names if n.startswith(".partial")]
     sources = json.loads((out / "sources.json").read_text())
     assert store[1]["umaze-dv"] in sources["runs"]
@@ -272,3 +274,13 @@ def test_malformed_ledger_is_one_line(tmp_path, capsys):
     assert "no results ledger" in one_line_error(
         capsys, report_main(["tables", "--ledger", str(tmp_path / "none.jsonl"), "--out", str(tmp_path / "r")]))
     assert not (tmp_path / "r").exists()
+
+
+def test_committed_tables_are_what_the_committed_ledger_gives(tmp_path):
+    """reports/ is rebuilt from reports/runs.jsonl; a stale committed table fails here."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent / "reports"
+    assert report_main(["tables", "--ledger", str(root / "runs.jsonl"), "--out", str(tmp_path), "--no-figures"]) == 0
+    for name in ["table1.md"] + [p.name for p in root.glob("table2-*.md")] + [p.name for p in root.glob("learning-*.md")]:
+        assert (tmp_path / name).read_text() == (root / name).read_text(), name

@@ -1,8 +1,10 @@
 """Learning curves: normalized score against training steps, with the BC floor drawn in.
 
-A series is one (profile, data, schedule, planned length) of a task evaluated at two or more
-step counts (``mdd-train --eval-at``); each point pools that series' runs (training seeds) at
-one step, like a table cell.
+A series is one (profile, data, schedule, planned length, variant) of a task evaluated at two
+or more step counts (``mdd-train --eval-at``), or part-way through (a run stopped before its
+planned steps); each point pools that series' runs (training seeds) at one step, like a table cell.
+Beside them, DV's schedule trained to other budgets (finished runs of fewer planned steps) shows
+as single points: a 2k-step run is not the 2k point of a 10k run (its learning rate has decayed).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mdd.report.tables import Cell, Measurement, pool
+from mdd.tasks import get_task
 
 
 @dataclass
@@ -38,18 +41,26 @@ def curves(ms: list[Measurement]) -> dict[str, Curve]:
     for task in sorted({m.task for m in ms}):
         planner = [m for m in ms if m.task == task and m.method == "mdd"]
         keys = sorted({(m.profile, m.data, m.schedule, m.planned, m.variant) for m in planner})
-        series = []
+        dv = str(get_task(task).dv_schedule)
+        series, budgets = [], []
         for key in keys:
             runs = [m for m in planner if (m.profile, m.data, m.schedule, m.planned, m.variant) == key]
             steps = sorted({m.steps for m in runs})
-            if len(steps) < 2:
-                continue
+            if len(steps) < 2 and all(m.finished for m in runs):
+                if key[2] == dv:  # DV's schedule trained to this budget: a point beside its curves
+                    budgets.append(key)
+                continue  # otherwise a finished run evaluated once is a table cell, not a curve
             at = {s: [m for m in runs if m.steps == s] for s in steps}
             seconds = {s: sum(m.train_seconds for m in v) / len(v) for s, v in at.items()
                        if all(m.train_seconds is not None for m in v)}
             series.append(Series(_series_label(runs[0]), {s: pool(v) for s, v in at.items()}, seconds))
         if not series:
             continue
+        for key in budgets:
+            runs = [m for m in planner if (m.profile, m.data, m.schedule, m.planned, m.variant) == key]
+            seconds = ({runs[0].steps: sum(m.train_seconds for m in runs) / len(runs)}
+                       if all(m.train_seconds is not None for m in runs) else {})
+            series.append(Series(_series_label(runs[0]), {runs[0].steps: pool(runs)}, seconds))
         curve = Curve(task, series)
         for profile, data in sorted({(m.profile, m.data) for m in planner}):
             bc = [m for m in ms if m.task == task and m.method == "bc" and m.finished

@@ -376,6 +376,8 @@ def build_table2(ms: list[Measurement]) -> dict[str, Table]:
             mdd_schedule = paper or best_schedule([m for m in group if m.schedule != dv], domain)
             group_rows.append(_measured_row("MDD", [m for m in group if m.schedule == mdd_schedule], columns,
                                             f"{note}; {mdd_schedule or 'no schedule measured'}"))
+            for row in group_rows:
+                row.group = note
             bc = _bc_row(dom, key, columns)
             _mark_below_bc(group_rows, bc)
             rows += group_rows + ([bc] if bc else [])
