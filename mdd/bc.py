@@ -7,8 +7,6 @@ trainer's interface, so ``mdd.train.train`` drives both (checkpoints, resume, ML
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import torch
 import torch.nn as nn
@@ -95,8 +93,7 @@ class BCTrainer:
 class BCPolicy:
     """A batched policy (n, obs_dim) -> (n, act_dim) from a BC checkpoint."""
 
-    def __init__(self, state: dict, task: Task, device: str = "cpu"):
-        cfg = Config.from_dict(json.loads(state["config"]))
+    def __init__(self, state: dict, cfg: Config, task: Task, device: str = "cpu"):
         self.state_dims = task.state_dims(cfg.data.state)
         self.norm = Normalizer.from_state(state["normalizer"])
         obs_dim = len(self.norm.state_mean)

@@ -53,10 +53,8 @@ def _se(x: np.ndarray) -> float:
     return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
-def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | None = None,
-                 device: str = "cpu") -> tuple[MCSSPlanner, dict]:
-    state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
-    task = get_task(state["task"])
+def _run_config(state: dict, overrides: dict | None) -> Config:
+    """A checkpoint's config with ``overrides`` applied, torch's threads set from it."""
     cfg = Config.from_dict(json.loads(state["config"]))
     if overrides:
         from mdd.config import apply_overrides
@@ -64,27 +62,33 @@ def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | No
         apply_overrides(cfg, overrides)
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
-    schedule = Schedule.parse(state["schedule"])
-    agent = Agent(cfg, schedule, task.state_dim(cfg.data.state), task.act_dim, device=device)
+    return cfg
+
+
+def _planner(state: dict, cfg: Config, seed: int, device: str) -> MCSSPlanner:
+    task = get_task(state["task"])
+    agent = Agent(cfg, Schedule.parse(state["schedule"]), task.state_dim(cfg.data.state), task.act_dim, device=device)
     agent.load_state_dict(state["agent"])
-    planner = MCSSPlanner(agent, Normalizer.from_state(state["normalizer"]), task.rebase_dims, seed, device,
-                          state_dims=task.state_dims(cfg.data.state))
-    return planner, state
+    return MCSSPlanner(agent, Normalizer.from_state(state["normalizer"]), task.rebase_dims, seed, device,
+                       state_dims=task.state_dims(cfg.data.state))
+
+
+def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | None = None,
+                 device: str = "cpu") -> tuple[MCSSPlanner, dict]:
+    state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
+    return _planner(state, _run_config(state, overrides), seed, device), state
 
 
 def load_policy(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | None = None,
                 device: str = "cpu") -> tuple[object, dict, Config]:
     """The run's batched policy (the MCSS planner, or a BC network), its checkpoint and config."""
     state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
+    cfg = _run_config(state, overrides)
     if state.get("method", "mdd") == "bc":
         from mdd.bc import BCPolicy
 
-        cfg = Config.from_dict(json.loads(state["config"]))
-        if cfg.train.threads > 0:
-            torch.set_num_threads(cfg.train.threads)
-        return BCPolicy(state, get_task(state["task"]), device), state, cfg
-    planner, state = load_planner(run_dir, seed, overrides, device)
-    return planner, state, planner.agent.cfg
+        return BCPolicy(state, cfg, get_task(state["task"]), device), state, cfg
+    return _planner(state, cfg, seed, device), state, cfg
 
 
 def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int = 0, num_envs: int | None = None,
@@ -110,6 +114,9 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text(json.dumps(asdict(result), indent=2))
     os.replace(tmp, path)
+    # one copy per evaluated step too: a learning curve's earlier points keep their episodes
+    step_path = path.with_name(f"eval-step{result.step}.json")
+    shutil.copyfile(path, step_path)
     run_id = state.get("mlflow_run_id")
     if track and run_id:
         tracking.log_to_run(run_id, {"eval/normalized_mean": result.normalized_mean,
@@ -117,8 +124,5 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
                                      "eval/raw_mean": result.raw_mean, "eval/episodes": episodes,
                                      "eval/seconds": result.seconds}, step=result.step,
                              artifacts=[str(path)])  # per-episode scores, for the report's bootstrap figures
-        # one copy per evaluated step too: a learning curve's earlier points keep their episodes
-        step_path = path.with_name(f"eval-step{result.step}.json")
-        shutil.copyfile(path, step_path)
         tracking.log_to_run(run_id, {}, step=result.step, artifacts=[str(step_path)], artifact_dir="evals")
     return result
