@@ -205,6 +205,9 @@ def eval_main(argv: list[str] | None = None) -> int:
                         help="override planning settings, e.g. --set plan.candidates=32")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("--ledger", type=Path, default=None, help="append the evaluation to this results ledger")
+    parser.add_argument("--diagnose", action="store_true",
+                        help="no episodes: check the inverse dynamics and the plans on the run's data (mdd/diagnose.py)")
+    parser.add_argument("--dataset", default=None, help="with --diagnose: data to check on (default: the run's)")
     parser.add_argument("--no-mlflow", action="store_true")
     parser.add_argument("--quiet", action="store_true")
 
@@ -214,6 +217,12 @@ def eval_main(argv: list[str] | None = None) -> int:
         from mdd.config import parse_set_args
         from mdd.evaluate import evaluate
 
+        if args.diagnose:
+            from mdd.diagnose import diagnose_run
+
+            result = diagnose_run(args.run_dir, args.dataset, seed=args.seed)
+            print(result.to_json() if args.json else result.to_markdown())
+            return 0
         if args.episodes is not None and args.episodes < 1:
             raise MddError(f"--episodes {args.episodes} must be >= 1")
         if args.num_envs is not None and args.num_envs < 1:

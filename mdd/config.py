@@ -52,6 +52,11 @@ class InvDynConfig:
     temperature: float = 0.5  # scales the initial noise only (DV)
     lr: float = 3e-4
     ema: float = 0.995
+    # The inverse dynamics MLP costs a few percent of a planner step, and at small budgets it is
+    # the weaker half of the policy (kitchen-partial at 10k steps: sampled-action MSE 0.11 given
+    # the true next state, BC's 0.016), so short runs can give it more updates and larger batches.
+    batch_size: int = 0  # 0 = train.batch_size (DV: the same batch)
+    updates_per_step: int = 1  # inverse dynamics updates per training step (DV: 1)
 
 
 @dataclass
@@ -256,6 +261,7 @@ def _check(cfg: Config) -> None:
         "planner.d_model": cfg.planner.d_model, "planner.depth": cfg.planner.depth,
         "critic.d_model": cfg.critic.d_model, "critic.depth": cfg.critic.depth,
         "invdyn.hidden": cfg.invdyn.hidden, "invdyn.steps": cfg.invdyn.steps,
+        "invdyn.updates_per_step": cfg.invdyn.updates_per_step,
         "train.steps": cfg.train.steps, "train.batch_size": cfg.train.batch_size,
         "bc.hidden": cfg.bc.hidden, "bc.layers": cfg.bc.layers, "bc.steps": cfg.bc.steps,
         "bc.batch_size": cfg.bc.batch_size,
@@ -277,6 +283,8 @@ def _check(cfg: Config) -> None:
     for key, (value, allowed) in choices.items():
         if value not in allowed:
             raise ConfigError(f"config value {key}={value!r}: use one of {', '.join(allowed)}")
+    if cfg.invdyn.batch_size < 0:
+        raise ConfigError(f"config value invdyn.batch_size={cfg.invdyn.batch_size} must be >= 0 (0 = train.batch_size)")
     if cfg.critic.steps < 0:
         raise ConfigError(f"config value critic.steps={cfg.critic.steps} must be >= 0 (0 = every step)")
     if not 1 <= cfg.invdyn.sampling_steps <= cfg.invdyn.steps:

@@ -79,7 +79,7 @@ class Trainer:
         self.opt_critic = _adam(a.critic.parameters(), cfg.critic.lr, dev)
         self.opt_invdyn = _adam(a.invdyn.parameters(), cfg.invdyn.lr, dev)
         self.sched_planner = CosineAnnealingLR(self.opt_planner, T_max=steps)
-        self.sched_invdyn = CosineAnnealingLR(self.opt_invdyn, T_max=steps)
+        self.sched_invdyn = CosineAnnealingLR(self.opt_invdyn, T_max=steps * cfg.invdyn.updates_per_step)
         self.sched_critic = (CosineAnnealingLR(self.opt_critic, T_max=steps) if cfg.critic.lr_schedule == "cosine"
                              else LambdaLR(self.opt_critic, lambda _: 1.0))
         self.generator = torch.Generator(device=dev).manual_seed(cfg.train.seed)
@@ -104,8 +104,6 @@ class Trainer:
         dev = self.cfg.train.device
         starts = self.windows.sample_starts(self.cfg.train.batch_size, g)
         plans, values = self.windows.planner_batch(starts)
-        policy_starts = self.windows.sample_policy_starts(self.cfg.train.batch_size, g)
-        cond, actions = self.windows.inverse_dynamics_batch(policy_starts)
         out = {}
 
         with accel.autocast(self.dtype, dev):
@@ -126,13 +124,17 @@ class Trainer:
             self.sched_critic.step()
             out["loss/critic"] = loss_critic.detach()
 
-        with accel.autocast(self.dtype, dev):
-            loss_invdyn = a.ddpm.loss(self.invdyn_fn, actions, cond, g)
-        self.opt_invdyn.zero_grad(set_to_none=True)
-        loss_invdyn.backward()
-        self.opt_invdyn.step()
-        self.sched_invdyn.step()
-        a.invdyn_ema.update(a.invdyn)
+        inv = self.cfg.invdyn
+        for _ in range(inv.updates_per_step):
+            policy_starts = self.windows.sample_policy_starts(inv.batch_size or self.cfg.train.batch_size, g)
+            cond, actions = self.windows.inverse_dynamics_batch(policy_starts)
+            with accel.autocast(self.dtype, dev):
+                loss_invdyn = a.ddpm.loss(self.invdyn_fn, actions, cond, g)
+            self.opt_invdyn.zero_grad(set_to_none=True)
+            loss_invdyn.backward()
+            self.opt_invdyn.step()
+            self.sched_invdyn.step()
+            a.invdyn_ema.update(a.invdyn)
         out["loss/invdyn"] = loss_invdyn.detach()
 
         self.step += 1

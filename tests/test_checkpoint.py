@@ -6,7 +6,7 @@ import torch
 from mdd import checkpoint
 from mdd.config import resolve
 from mdd.data import storage
-from mdd.errors import CheckpointError
+from mdd.errors import CheckpointError, ConfigError
 from mdd.schedule import Schedule
 from mdd.tasks import get_task
 from mdd.train import train
@@ -102,3 +102,26 @@ def test_the_critic_stops_after_its_steps_on_a_cosine_schedule(tmp_path, umaze_d
     _assert_same(frozen, trainer.agent.critic.state_dict())
     lr0 = cfg.critic.lr
     assert trainer.sched_critic.get_last_lr()[0] == pytest.approx(lr0 * (1 + math.cos(math.pi * 3 / 6)) / 2)
+
+
+def test_the_inverse_dynamics_takes_its_own_updates_and_batch(tmp_path, umaze_dataset_path):
+    from mdd.train import Trainer
+
+    task = get_task("maze2d-umaze")
+    cfg = resolve("smoke", overrides={"train.steps": 4, "invdyn.updates_per_step": 3, "invdyn.batch_size": 40})
+    trainer = Trainer(task, Schedule.parse("2x10,4x21"), cfg, storage.load(umaze_dataset_path))
+    batches = []
+    sample = trainer.windows.sample_policy_starts
+    trainer.windows.sample_policy_starts = lambda b, g: batches.append(b) or sample(b, g)
+    for _ in range(2):
+        trainer.train_step()
+    assert batches == [40] * 6
+    assert int(trainer.opt_invdyn.state_dict()["state"][0]["step"]) == 6
+    assert int(trainer.opt_planner.state_dict()["state"][0]["step"]) == 2
+    # the cosine runs over every inverse dynamics update: 6 of 12 is half-way
+    lr0 = cfg.invdyn.lr
+    assert trainer.sched_invdyn.get_last_lr()[0] == pytest.approx(lr0 / 2)
+    with pytest.raises(ConfigError, match="invdyn.updates_per_step=0 must be >= 1"):
+        resolve("smoke", overrides={"invdyn.updates_per_step": 0})
+    with pytest.raises(ConfigError, match="invdyn.batch_size=-1 must be >= 0"):
+        resolve("smoke", overrides={"invdyn.batch_size": -1})

@@ -1,0 +1,67 @@
+import json
+
+import pytest
+import torch
+
+from mdd import diagnose as diag
+from mdd.cli import eval_main, train_main
+from mdd.data import storage
+from mdd.data.windows import WindowDataset
+from mdd.schedule import Schedule
+from mdd.tasks import get_task
+from test_cli import one_line_error
+
+
+class _OraclePlanner:
+    """Plans the data's own window from any data state: a perfect planner's diagnosis."""
+
+    def __init__(self, windows: WindowDataset):
+        self.windows, self.norm = windows, windows.normalizer
+        self.index = {tuple(row.tolist()): i for i, row in enumerate(windows.obs)}
+
+    def plan(self, obs):
+        starts = torch.tensor([self.index[tuple(row.tolist())] for row in obs])
+        return self.norm.normalize(self.windows.windows(starts)), None
+
+
+def test_a_perfect_planner_and_inverse_dynamics_diagnose_as_the_data(monkeypatch, umaze_dataset_path):
+    task = get_task("maze2d-umaze")
+    windows = WindowDataset(storage.load(umaze_dataset_path), Schedule.parse("5x10,20x21"), task.value)
+    lookup = {tuple(row.tolist()): i for i, row in enumerate(windows.obs)}
+    monkeypatch.setattr(diag, "_invdyn_actions", lambda planner, s_t, s_next: windows.actions[
+        torch.tensor([lookup[tuple(r.tolist())] for r in s_t])])
+    result = diag.diagnose(_OraclePlanner(windows), windows, samples=64)
+    assert result.invdyn_action_mse == 0.0 and result.invdyn_explained == pytest.approx(1.0)
+    assert result.plan_first_error == pytest.approx(0.0, abs=1e-5)
+    assert result.plan_consistency == pytest.approx(result.data_consistency, abs=1e-5)
+    assert 0.0 < result.data_first_jump and -1.0 <= result.data_consistency <= 1.0
+    assert result.action_variance == pytest.approx(float(windows.actions.var(0, unbiased=False).mean()), rel=0.5)
+
+
+def test_mdd_eval_diagnose_reports_the_three_checks(capsys, tmp_path, umaze_dataset_path):
+    run = tmp_path / "run"
+    assert train_main(["maze2d-umaze", "--profile", "smoke", "--dataset", str(umaze_dataset_path),
+                       "--out", str(run), "--no-mlflow", "--quiet"]) == 0
+    capsys.readouterr()
+    assert eval_main([str(run), "--diagnose"]) == 0
+    table = capsys.readouterr().out
+    assert "maze2d-umaze 15x31, step 20" in table
+    assert table.count("\n| ") == 4  # header and three checks
+    assert eval_main([str(run), "--diagnose", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["step"] == 20 and result["samples"] > 0
+    assert all(isinstance(result[k], float) for k in ("invdyn_action_mse", "plan_first_error", "plan_consistency"))
+    assert not (run / "eval.json").exists()  # a diagnosis plays no episodes
+
+    (run / "run.json").write_text(json.dumps({"dataset": str(tmp_path / "gone.hdf5")}))
+    err = one_line_error(capsys, eval_main([str(run), "--diagnose"]))
+    assert "gone.hdf5 not found" in err
+
+
+def test_diagnose_refuses_a_bc_run(capsys, tmp_path, umaze_dataset_path):
+    run = tmp_path / "bc"
+    assert train_main(["maze2d-umaze", "--method", "bc", "--profile", "smoke", "--dataset", str(umaze_dataset_path),
+                       "--out", str(run), "--no-mlflow", "--quiet"]) == 0
+    capsys.readouterr()
+    err = one_line_error(capsys, eval_main([str(run), "--diagnose"]))
+    assert "is a bc run" in err
