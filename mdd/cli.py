@@ -220,7 +220,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         if args.diagnose:
             from mdd.diagnose import diagnose_run
 
-            result = diagnose_run(args.run_dir, args.dataset, seed=args.seed)
+            result = diagnose_run(args.run_dir, args.dataset, seed=args.seed, overrides=parse_set_args(args.set))
             print(result.to_json() if args.json else result.to_markdown())
             return 0
         if args.episodes is not None and args.episodes < 1:

@@ -120,12 +120,13 @@ def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, s
 
 
 def diagnose_run(run_dir: str | os.PathLike, dataset: str | None = None, samples: int = 128,
-                 seed: int = 0) -> Diagnosis:
-    """Diagnose a planner run on its training data (``run.json``'s dataset) or on ``dataset``."""
+                 seed: int = 0, overrides: dict | None = None) -> Diagnosis:
+    """Diagnose a planner run on its training data (``run.json``'s dataset) or on ``dataset``,
+    with planning ``overrides`` (e.g. plan.temperature) as an evaluation would take them."""
     from mdd.evaluate import load_policy
 
     run_dir = Path(run_dir)
-    planner, state, cfg = load_policy(run_dir, seed, {"plan.compile": False})
+    planner, state, cfg = load_policy(run_dir, seed, {"plan.compile": False, **(overrides or {})})
     if not isinstance(planner, MCSSPlanner):
         raise MddError(f"{run_dir} is a {state.get('method')} run: --diagnose checks a planner's halves")
     if dataset is None:

@@ -52,6 +52,13 @@ def test_mdd_eval_diagnose_reports_the_three_checks(capsys, tmp_path, umaze_data
     assert result["step"] == 20 and result["samples"] > 0
     assert all(isinstance(result[k], float) for k in ("invdyn_action_mse", "plan_first_error", "plan_consistency"))
     assert not (run / "eval.json").exists()  # a diagnosis plays no episodes
+    # planning settings apply as in an evaluation: a colder sample plans differently
+    assert eval_main([str(run), "--diagnose", "--json", "--set", "plan.temperature=0.1"]) == 0
+    cold = json.loads(capsys.readouterr().out)
+    assert cold["plan_first_error"] != result["plan_first_error"]
+    assert cold["invdyn_action_mse"] == result["invdyn_action_mse"]  # the same seed, the same actions
+    err = one_line_error(capsys, eval_main([str(run), "--diagnose", "--set", "plan.bogus=1"]))
+    assert "unknown config key 'plan.bogus'" in err
 
     (run / "run.json").write_text(json.dumps({"dataset": str(tmp_path / "gone.hdf5")}))
     err = one_line_error(capsys, eval_main([str(run), "--diagnose"]))
