@@ -37,7 +37,7 @@ def schedule_diagram(schedules: dict[str, Schedule | str], path: str | Path, tit
     path.parent.mkdir(parents=True, exist_ok=True)
     out = [path.with_suffix(".png"), path.with_suffix(".pdf")]
     for p in out:
-        fig.savefig(p, dpi=130)
+        fig.savefig(p, dpi=130, metadata=_metadata(p))
     plt.close(fig)
     return out
 
@@ -47,9 +47,14 @@ def _save(fig, path: str | Path) -> list[Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     out = [path.with_suffix(".png"), path.with_suffix(".pdf")]
     for p in out:
-        fig.savefig(p, dpi=130, bbox_inches="tight")
+        fig.savefig(p, dpi=130, bbox_inches="tight", metadata=_metadata(p))
     plt.close(fig)
     return out
+
+
+def _metadata(path: Path) -> dict:
+    """No creation date in a PDF, so rebuilding the reports from the same ledger changes no file."""
+    return {"CreationDate": None} if path.suffix == ".pdf" else {}
 
 
 def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path, title: str,
