@@ -52,9 +52,9 @@ class InvDynConfig:
     temperature: float = 0.5  # scales the initial noise only (DV)
     lr: float = 3e-4
     ema: float = 0.995
-    # The inverse dynamics MLP costs a few percent of a planner step, and at small budgets it is
-    # the weaker half of the policy (kitchen-partial at 10k steps: sampled-action MSE 0.11 given
-    # the true next state, BC's 0.016), so short runs can give it more updates and larger batches.
+    # At small budgets the inverse dynamics can be the weaker half of the policy (kitchen-partial,
+    # 10k steps at DV's 1:1: sampled-action MSE 0.11 given the true next state, 0.03 with 4
+    # updates of 256 per step, for 42% more time per step; README "Evidence at CPU scale").
     batch_size: int = 0  # 0 = train.batch_size (DV: the same batch)
     updates_per_step: int = 1  # inverse dynamics updates per training step (DV: 1)
 
