@@ -87,8 +87,9 @@ def _first_planned(planner: MCSSPlanner, obs: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, seed: int = 0) -> Diagnosis:
-    """The three checks on ``samples`` data states drawn with ``seed``."""
+def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, seed: int = 0,
+             task: str = "", step: int = 0) -> Diagnosis:
+    """The three checks on ``samples`` data states drawn with ``seed`` (``task`` and ``step`` label the result)."""
     g = torch.Generator().manual_seed(seed)
     jump = windows.schedule.first_jump
 
@@ -110,7 +111,7 @@ def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, s
     p0 = _first_planned(planner, s0)
     p1 = _first_planned(planner, s1)
     return Diagnosis(
-        task="", schedule=str(windows.schedule), step=0, samples=len(starts),
+        task=task, schedule=str(windows.schedule), step=step, samples=len(starts),
         invdyn_action_mse=invdyn_mse, action_variance=action_var,
         plan_first_error=float((p0 - obs[starts + jump]).norm(dim=-1).mean()),
         data_first_jump=float(d0.norm(dim=-1).mean()),
@@ -139,6 +140,4 @@ def diagnose_run(run_dir: str | os.PathLike, dataset: str | None = None, samples
     task = get_task(state["task"])
     data = loaders.load_dataset(dataset, task).with_state(task.state_dims(cfg.data.state))
     windows = WindowDataset(data, Schedule.parse(state["schedule"]), task.value, task.rebase_dims)
-    result = diagnose(planner, windows, samples, seed)
-    result.task, result.step = task.name, int(state["step"])
-    return result
+    return diagnose(planner, windows, samples, seed, task.name, int(state["step"]))
