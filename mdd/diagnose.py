@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from mdd.data import loaders
-from mdd.data.windows import WindowDataset, inverse_dynamics_features
+from mdd.data.windows import WindowDataset
 from mdd.errors import MddError
 from mdd.planner import MCSSPlanner
 from mdd.schedule import Schedule
@@ -73,19 +73,6 @@ class Diagnosis:
         return json.dumps(out, indent=2)
 
 
-def _invdyn_actions(planner: MCSSPlanner, s_t: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
-    agent, inv = planner.agent, planner.agent.cfg.invdyn
-    cond = inverse_dynamics_features(s_t, s_next, planner.norm.state_mean, planner.norm.state_std,
-                                     planner.rebase_dims)
-    return agent.ddpm.sample(planner.invdyn, cond, agent.act_dim, inv.temperature, planner.generator,
-                             inv.sampling_steps)
-
-
-def _first_planned(planner: MCSSPlanner, obs: torch.Tensor) -> torch.Tensor:
-    chosen, _ = planner.plan(obs)
-    return planner.norm.denormalize(chosen[:, 1])
-
-
 @torch.no_grad()
 def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, seed: int = 0,
              task: str = "", step: int = 0) -> Diagnosis:
@@ -96,7 +83,7 @@ def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, s
     policy = windows.sample_policy_starts(samples, g)
     cond_next = torch.minimum(policy + jump, windows.policy_last[policy])
     actions = windows.actions[policy]
-    sampled = _invdyn_actions(planner, windows.obs[policy], windows.obs[cond_next])
+    sampled = planner.actions_toward(windows.obs[policy], windows.obs[cond_next])
     invdyn_mse = float(F.mse_loss(sampled, actions))
     action_var = float(((actions - actions.mean(0)) ** 2).mean())
 
@@ -108,8 +95,7 @@ def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, s
     obs = windows.obs
     s0, s1 = obs[starts], obs[starts + 1]
     d0, d1 = obs[starts + jump] - s0, obs[starts + 1 + jump] - s1
-    p0 = _first_planned(planner, s0)
-    p1 = _first_planned(planner, s1)
+    p0, p1 = planner.first_target(s0), planner.first_target(s1)
     return Diagnosis(
         task=task, schedule=str(windows.schedule), step=step, samples=len(starts),
         invdyn_action_mse=invdyn_mse, action_variance=action_var,

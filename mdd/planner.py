@@ -61,14 +61,22 @@ class MCSSPlanner:
         self.batch = max(self.batch, n)
         if n < self.batch:
             obs = torch.cat([obs, obs[:1].expand(self.batch - n, -1)])
+        return self.actions_toward(obs, self.first_target(obs))[:n]
+
+    @torch.no_grad()
+    def first_target(self, obs: torch.Tensor) -> torch.Tensor:
+        """The chosen plan's first planned state s_{t+K_1}, in state units."""
         chosen, _ = self.plan(obs)
-        target = self.norm.denormalize(chosen[:, 1])
+        return self.norm.denormalize(chosen[:, 1])
+
+    @torch.no_grad()
+    def actions_toward(self, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The inverse dynamics' sampled actions from ``obs`` toward ``target`` (state units)."""
         cond = inverse_dynamics_features(obs, target, self.norm.state_mean, self.norm.state_std, self.rebase_dims)
         inv = self.agent.cfg.invdyn
         with accel.autocast(self.dtype, self.device):
-            actions = self.agent.ddpm.sample(self.invdyn, cond, self.agent.act_dim, inv.temperature,
-                                             self.generator, inv.sampling_steps)
-        return actions[:n]
+            return self.agent.ddpm.sample(self.invdyn, cond, self.agent.act_dim, inv.temperature,
+                                          self.generator, inv.sampling_steps)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)

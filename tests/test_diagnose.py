@@ -19,17 +19,19 @@ class _OraclePlanner:
         self.windows, self.norm = windows, windows.normalizer
         self.index = {tuple(row.tolist()): i for i, row in enumerate(windows.obs)}
 
-    def plan(self, obs):
-        starts = torch.tensor([self.index[tuple(row.tolist())] for row in obs])
-        return self.norm.normalize(self.windows.windows(starts)), None
+    def _rows(self, obs):
+        return torch.tensor([self.index[tuple(row.tolist())] for row in obs])
+
+    def first_target(self, obs):
+        return self.windows.windows(self._rows(obs))[:, 1]
+
+    def actions_toward(self, obs, target):  # a perfect inverse dynamics: the data's own actions
+        return self.windows.actions[self._rows(obs)]
 
 
-def test_a_perfect_planner_and_inverse_dynamics_diagnose_as_the_data(monkeypatch, umaze_dataset_path):
+def test_a_perfect_planner_and_inverse_dynamics_diagnose_as_the_data(umaze_dataset_path):
     task = get_task("maze2d-umaze")
     windows = WindowDataset(storage.load(umaze_dataset_path), Schedule.parse("5x10,20x21"), task.value)
-    lookup = {tuple(row.tolist()): i for i, row in enumerate(windows.obs)}
-    monkeypatch.setattr(diag, "_invdyn_actions", lambda planner, s_t, s_next: windows.actions[
-        torch.tensor([lookup[tuple(r.tolist())] for r in s_t])])
     result = diag.diagnose(_OraclePlanner(windows), windows, samples=64)
     assert result.invdyn_action_mse == 0.0 and result.invdyn_explained == pytest.approx(1.0)
     assert result.plan_first_error == pytest.approx(0.0, abs=1e-5)
