@@ -50,9 +50,12 @@ def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path):
 def test_constraint_violations_are_recorded_and_not_trained(tmp_path):
     opts = options(tmp_path, 2)
     opts.space = opts.space.with_overrides(span_min=400, span_max=430, jump_low=2, jump_high=30)
-    study = run_sweep(opts, ensure, echo=lambda s: None)
+    lines = []
+    study = run_sweep(opts, ensure, echo=lines.append)
     violated = [t for t in study.trials if "constraint" in t.user_attrs]
     assert violated and all(t.state.name == "PRUNED" for t in violated)
+    for t in violated:  # the log accounts for every trial number, the rejected ones included
+        assert any(line.startswith(f"trial {t.number:>3} breaks the space's constraints") for line in lines)
     for t in violated:
         assert not (tmp_path / "sweep" / "trials" / f"{t.number:04d}").exists()
     trained = [t for t in study.trials if "constraint" not in t.user_attrs]

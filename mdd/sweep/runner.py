@@ -316,6 +316,9 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             except (ConstraintViolation, MddError) as exc:
                 trial.set_user_attr("constraint", str(exc))
                 study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+                # Every trial number gets a line; this one is not trained and not counted in --trials.
+                echo(f"trial {trial.number:>3} breaks the space's constraints ({str(exc)[:120]}): resampled, "
+                     "not counted")
                 resamples += 1
                 if resamples >= MAX_RESAMPLES:
                     raise MddError(f"{MAX_RESAMPLES} schedules in a row broke the space's constraints "
