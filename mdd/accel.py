@@ -80,7 +80,8 @@ class Compiled:
     checkpoints never see the compiled wrapper.
     """
 
-    def __init__(self, module: nn.Module, enabled: bool, device: str | torch.device, inference: bool = False):
+    def __init__(self, module: nn.Module, enabled: bool, device: str | torch.device, inference: bool = False,
+                 autotune: bool = True):
         self.module = module
         self.compiled: Callable | None = None
         self.config: dict = {}
@@ -92,10 +93,13 @@ class Compiled:
                 # (AMX/AVX-512 micro-kernels, bias and activations fused in) can be autotuned
                 # against oneDNN: about 15% off a DiT forward here, a few seconds more compiling.
                 # Compilation happens at the first call, so the options are patched around the
-                # calls rather than passed here.
-                self.config = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
-                               "max_autotune_report_choices_stats": False}
-                _quiet_autotune()
+                # calls rather than passed here. Autotuning benchmarks every GEMM's candidates once
+                # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that.
+                self.config = {"freezing": True}
+                if autotune:
+                    self.config.update({"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
+                                        "max_autotune_report_choices_stats": False})
+                    _quiet_autotune()
             mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
             self.compiled = torch.compile(module, dynamic=False, mode=mode)
 

@@ -93,6 +93,7 @@ class PlanConfig:
     solver: str = "ddim"  # reverse process: "ddim" (DV) or "dpm++2m" (DPM-Solver++ 2M, fewer steps)
     precision: str = "auto"  # as train.precision; checkpoints are fp32 and evaluate in either
     compile: bool = True  # torch.compile the eval networks with frozen weights
+    autotune: bool = True  # CPU: autotune inductor's GEMM templates for them (faster decisions, longer compile)
 
 
 @dataclass
@@ -174,6 +175,8 @@ PROFILES: dict[str, dict[str, Any]] = {
         "plan.candidates": 16,
         "plan.sampling_steps": 10,
         "plan.num_envs": 10,
+        # GEMM autotuning costs more compile time (about 1.5 min cold) than it saves in 10 episodes
+        "plan.autotune": False,
         "eval.episodes": 10,
         "eval.rung_episodes": 5,
     },

@@ -39,8 +39,8 @@ class MCSSPlanner:
         nets = (agent.planner_ema.model, agent.critic, agent.invdyn_ema.model)
         for model in nets:
             model.eval()
-        self.denoiser, self.critic, self.invdyn = (accel.Compiled(m, cfg.compile, self.device, inference=True)
-                                                   for m in nets)
+        self.denoiser, self.critic, self.invdyn = (
+            accel.Compiled(m, cfg.compile, self.device, inference=True, autotune=cfg.autotune) for m in nets)
         self.batch = 0
 
     @torch.no_grad()

@@ -78,3 +78,15 @@ def test_a_failing_compiler_falls_back_to_eager_once(monkeypatch, caplog):
 def test_compile_can_be_switched_off():
     assert not accel.Compiled(_tiny_planner(), enabled=False, device="cpu").is_compiled
     assert resolve("paper").train.compile and not resolve("smoke").train.compile
+
+
+def test_inference_autotuning_is_a_switch():
+    model = _tiny_planner().eval()
+    tuned = accel.Compiled(model, enabled=True, device="cpu", inference=True)
+    plain = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False)
+    assert tuned.config["freezing"] and tuned.config["max_autotune"]
+    assert plain.config == {"freezing": True}  # frozen weights, no GEMM autotuning
+    x, t = torch.randn(4, 6, 3), torch.rand(4)
+    with torch.no_grad():
+        torch.testing.assert_close(plain(x, t), model(x, t), atol=1e-5, rtol=1e-4)
+    assert resolve("cpu").plan.autotune and not resolve("quick").plan.autotune

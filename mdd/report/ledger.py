@@ -31,7 +31,7 @@ REQUIRED = ("id", "task", "method", "schedule", "profile", "seed", "steps", "pla
 # hash, so the seeds of one setting share it.
 _UNHASHED = {("train", "seed"), ("train", "threads"), ("train", "device"), ("train", "gpus"),
              ("train", "log_every"), ("train", "checkpoint_every"), ("eval", "episodes"),
-             ("eval", "rung_episodes"), ("plan", "num_envs")}
+             ("eval", "rung_episodes"), ("plan", "num_envs"), ("plan", "autotune")}
 
 
 def config_hash(config: dict[str, dict[str, Any]]) -> str:
