@@ -129,7 +129,8 @@ def test_measured_cells_reproduce_the_store(store):
     assert _row(t1, "DV", note_has="50 steps").cells["maze2d-large"].mean == 99.0
     t2 = tables.build_table2(ms)["maze2d"]
     assert _row(t2, "DV-17", note_has="100 steps").cells["maze2d-umaze"].mean == 85.5
-    assert _row(t2, "DV-25", note_has="100 steps").cells["maze2d-umaze"] is None
+    # a jump with no run in a group gets no row of dashes
+    assert not [r for r in t2.rows if r.method == "DV-25" and r.source == "measured" and "100 steps" in r.note]
 
 
 def test_runs_of_another_variant_get_their_own_row(store, tmp_path):

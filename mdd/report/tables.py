@@ -372,7 +372,9 @@ def build_table2(ms: list[Measurement]) -> dict[str, Table]:
             group_rows = []
             for j in (*jumps, Schedule.parse(dv).jumps[0]):
                 sched = str(Schedule.uniform(j, horizon))
-                group_rows.append(_measured_row(f"DV-{j}", [m for m in group if m.schedule == sched], columns, note))
+                row = _measured_row(f"DV-{j}", [m for m in group if m.schedule == sched], columns, note)
+                if any(row.cells.values()):  # a jump never run in this group gets no row of dashes
+                    group_rows.append(row)
             mdd_schedule = paper or best_schedule([m for m in group if m.schedule != dv], domain)
             group_rows.append(_measured_row("MDD", [m for m in group if m.schedule == mdd_schedule], columns,
                                             f"{note}; {mdd_schedule or 'no schedule measured'}"))
