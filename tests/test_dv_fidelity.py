@@ -60,7 +60,12 @@ def test_critic_norms_have_no_affine_and_the_value_is_a_linear_read_of_token_zer
     assert isinstance(critic.head, torch.nn.Linear) and critic.head.out_features == 1
     plan = torch.randn(5, 4, 3)
     hidden = critic.blocks(critic.inp(plan) + critic.pos[None])
-    torch.testing.assert_close(critic(plan), critic.head(hidden[:, 0]).squeeze(-1))
+    full = critic.head(hidden[:, 0]).squeeze(-1)
+    value = critic(plan)  # its last block computes token 0 alone: the same value and gradients
+    torch.testing.assert_close(value, full)
+    params = list(critic.parameters())
+    for fast, slow in zip(torch.autograd.grad(value.sum(), params), torch.autograd.grad(full.sum(), params)):
+        torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-4)
 
 
 def test_dit_noise_embedding_is_dvs():

@@ -19,9 +19,13 @@ class CriticBlock(nn.Module):
         self.norm2 = plain_norm(d_model)
         self.mlp = mlp(d_model)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, first_only: bool = False) -> torch.Tensor:
+        """(B, H, d) -> (B, H, d), or with ``first_only`` token 0's output alone (B, 1, d)."""
         x = self.norm1(x)
-        x = x + self.attn(x)
+        if first_only:
+            x = x[:, :1] + self.attn(x, queries=1)
+        else:
+            x = x + self.attn(x)
         return x + self.mlp(self.norm2(x))
 
 
@@ -38,5 +42,10 @@ class HorizonCritic(nn.Module):
         xavier_init(self)
 
     def forward(self, plan: torch.Tensor) -> torch.Tensor:
-        h = self.blocks(self.inp(plan) + self.pos[None])
-        return self.head(h[:, 0]).squeeze(-1)
+        h = self.inp(plan) + self.pos[None]
+        *inner, last = self.blocks
+        for block in inner:
+            h = block(h)
+        # Only token 0 is read, so the last block computes token 0's output alone (its attention
+        # still sees every token): the same value as the full stack, at about half its cost.
+        return self.head(last(h, first_only=True)[:, 0]).squeeze(-1)

@@ -78,9 +78,18 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(d_model, 3 * d_model)
         self.proj = nn.Linear(d_model, d_model)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, queries: int | None = None) -> torch.Tensor:
+        """(B, n, d) -> (B, n, d); with ``queries``, only the first ``queries`` tokens' outputs
+        (B, queries, d), every token still a key and value: the same numbers, without the rest's
+        query rows."""
         b, n, d = x.shape
-        q, k, v = self.qkv(x).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        split = (b, -1, self.heads, d // self.heads)
+        if queries is None:
+            q, k, v = self.qkv(x).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        else:  # the fused projection's rows are [W_q; W_k; W_v]: project queries and keys/values apart
+            w, bias = self.qkv.weight, self.qkv.bias
+            q = F.linear(x[:, :queries], w[:d], bias[:d]).view(split).transpose(1, 2)
+            k, v = F.linear(x, w[d:], bias[d:]).view(b, n, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
         # Plans are short (H <= 40 tokens): explicit attention is a few small batched matmuls, and
         # in bf16 on CPU it runs several times faster than PyTorch's flash kernel (whose backward
         # dominated a training step). The scale is a buffer, not a Python float, so that inductor's
@@ -88,7 +97,7 @@ class SelfAttention(nn.Module):
         scores = (q @ k.transpose(-2, -1)) * self.scale
         scores = (scores - scores.amax(dim=-1, keepdim=True)).exp()
         out = (scores / scores.sum(dim=-1, keepdim=True)) @ v
-        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+        return self.proj(out.transpose(1, 2).reshape(b, -1, d))
 
 
 class TanhGELU(nn.Module):
