@@ -158,8 +158,8 @@ PROFILES: dict[str, dict[str, Any]] = {
         "plan.num_envs": 20,
         "eval.episodes": 20,
     },
-    # The quickstart: the cpu profile's networks for 2,000 steps on a 100k-step dataset, one thread
-    # per run so two sweep workers share 2 cores; minutes, and it learns (README).
+    # The quickstart: the cpu profile's networks for 1,500 steps on a 100k-step dataset, one thread
+    # per run so two sweep workers share 2 cores; about 5 minutes, and it learns (README).
     "quick": {
         "planner.time_embedding": "index",
         "data.size": 100_000,
@@ -167,7 +167,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "planner.lr": 3e-4,
         "planner.ema": 0.999,
         "critic.d_model": 128,
-        "train.steps": 2000,
+        "train.steps": 1500,
         "train.batch_size": 64,
         "train.threads": 1,
         "train.log_every": 100,
