@@ -91,7 +91,7 @@ class Compiled:
                 # Fold the weights into the graph (and the bf16 casts with them): an evaluation's
                 # networks never change. With frozen weights inductor's own CPU GEMM templates
                 # (AMX/AVX-512 micro-kernels, bias and activations fused in) can be autotuned
-                # against oneDNN: about 15% off a DiT forward here, a few seconds more compiling.
+                # against oneDNN: about 15% off a DiT forward here, for a minute or more of extra cold compiling.
                 # Compilation happens at the first call, so the options are patched around the
                 # calls rather than passed here. Autotuning benchmarks every GEMM's candidates once
                 # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that.

@@ -54,9 +54,8 @@ def test_constraint_violations_are_recorded_and_not_trained(tmp_path):
     study = run_sweep(opts, ensure, echo=lines.append)
     violated = [t for t in study.trials if "constraint" in t.user_attrs]
     assert violated and all(t.state.name == "PRUNED" for t in violated)
-    for t in violated:  # the log accounts for every trial number, the rejected ones included
+    for t in violated:  # logged (every trial number gets a line) but never trained
         assert any(line.startswith(f"trial {t.number:>3} breaks the space's constraints") for line in lines)
-    for t in violated:
         assert not (tmp_path / "sweep" / "trials" / f"{t.number:04d}").exists()
     trained = [t for t in study.trials if "constraint" not in t.user_attrs]
     assert len(trained) == 2

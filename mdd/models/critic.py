@@ -47,5 +47,5 @@ class HorizonCritic(nn.Module):
         for block in inner:
             h = block(h)
         # Only token 0 is read, so the last block computes token 0's output alone (its attention
-        # still sees every token): the same value as the full stack, at about half its cost.
+        # still sees every token): the same value as the full stack, with a depth-2 critic's FLOPs down by ~40%.
         return self.head(last(h, first_only=True)[:, 0]).squeeze(-1)

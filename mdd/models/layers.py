@@ -83,13 +83,13 @@ class SelfAttention(nn.Module):
         (B, queries, d), every token still a key and value: the same numbers, without the rest's
         query rows."""
         b, n, d = x.shape
-        split = (b, -1, self.heads, d // self.heads)
+        h, dh = self.heads, d // self.heads
         if queries is None:
-            q, k, v = self.qkv(x).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+            q, k, v = self.qkv(x).view(b, n, 3, h, dh).permute(2, 0, 3, 1, 4)
         else:  # the fused projection's rows are [W_q; W_k; W_v]: project queries and keys/values apart
             w, bias = self.qkv.weight, self.qkv.bias
-            q = F.linear(x[:, :queries], w[:d], bias[:d]).view(split).transpose(1, 2)
-            k, v = F.linear(x, w[d:], bias[d:]).view(b, n, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+            q = F.linear(x[:, :queries], w[:d], bias[:d]).view(b, queries, h, dh).transpose(1, 2)
+            k, v = F.linear(x, w[d:], bias[d:]).view(b, n, 2, h, dh).permute(2, 0, 3, 1, 4)
         # Plans are short (H <= 40 tokens): explicit attention is a few small batched matmuls, and
         # in bf16 on CPU it runs several times faster than PyTorch's flash kernel (whose backward
         # dominated a training step). The scale is a buffer, not a Python float, so that inductor's

@@ -181,8 +181,8 @@ class Measurement:
 # What a variant ignores: how a run was executed and logged, its length (a group's own key),
 # and the sections the other method does not use.
 _NOT_VARIANT = {"train.seed", "train.threads", "train.device", "train.gpus", "train.log_every",
-                "train.checkpoint_every", "train.steps", "train.compile", "plan.compile", "plan.autotune", "plan.num_envs",
-                "eval.episodes", "eval.rung_episodes", "bc.steps"}
+                "train.checkpoint_every", "train.steps", "train.compile", "plan.compile", "plan.autotune",
+                "plan.num_envs", "eval.episodes", "eval.rung_episodes", "bc.steps"}
 _METHOD_SECTIONS = {"mdd": {"data", "planner", "critic", "invdyn", "train", "plan"}, "bc": {"data", "bc", "train"}}
 
 
