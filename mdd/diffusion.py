@@ -67,17 +67,21 @@ class VPSDE:
         times = self.time_grid(steps)
         grid = [self._scalar_alpha_sigma(t) for t in times]
         lambdas = [math.log(a / s) for a, s in grid]
-        t_now = torch.empty(b, device=first.device)
+        # One noise level for the whole batch, as a (1,) tensor: the denoiser embeds it once and
+        # broadcasts its adaLN modulation over the candidates (the same numbers as a (B,) copy).
+        t_now = torch.empty(1, device=first.device)
         prev_x0, prev_h = None, None
         for i, t in enumerate(times[:-1]):
             (a_now, s_now), (a_next, s_next) = grid[i], grid[i + 1]
-            eps = model(x, t_now.fill_(t)).float()
-            x0 = (x - s_now * eps) / a_now
-            if i == steps - 1:
-                x = x0  # the last step reports the clean estimate
+            eps = model(x, t_now.fill_(t))
+            if i == steps - 1:  # the last step reports the clean estimate x0 = (x - s eps) / a
+                x = torch.add(x, eps, alpha=-s_now).div_(a_now)
             elif solver == "ddim":
-                x = a_next * x0 + s_next * eps
+                # a_next x0 + s_next eps with x0 substituted: one scaled add instead of six passes
+                x = torch.add(x * (a_next / a_now), eps, alpha=s_next - a_next * s_now / a_now)
             else:
+                eps = eps.float()
+                x0 = (x - s_now * eps) / a_now
                 h = lambdas[i + 1] - lambdas[i]
                 if prev_x0 is None:
                     d_est = x0  # first step: first order (DPM-Solver++ 1, i.e. DDIM)

@@ -92,6 +92,27 @@ def test_sampler_solvers_agree_on_a_model_that_knows_the_answer():
         torch.testing.assert_close(out, target, atol=1e-4, rtol=1e-4)
 
 
+def test_ddim_is_the_x0_form_of_dvs_update():
+    """The sampler's one scaled add per step equals DDIM written through the clean estimate."""
+    sde, first = VPSDE(), torch.randn(3, 2)
+
+    class Wobbly(torch.nn.Module):  # any deterministic eps(x, t), per plan
+        def forward(self, x, t):
+            return torch.sin(3 * x) * t[:, None, None] + 0.1 * x
+
+    out = sde.sample(Wobbly(), first, 5, 6, generator=torch.Generator().manual_seed(2))
+    x = torch.randn((3, 5, 2), generator=torch.Generator().manual_seed(2))
+    x[:, 0] = first
+    times = sde.time_grid(6)
+    for i, t in enumerate(times[:-1]):
+        (a, s), (a_next, s_next) = (sde._scalar_alpha_sigma(u) for u in (t, times[i + 1]))
+        eps = Wobbly()(x, torch.full((3,), t))
+        x0 = (x - s * eps) / a
+        x = x0 if i == 5 else a_next * x0 + s_next * eps
+        x[:, 0] = first
+    torch.testing.assert_close(out, x, rtol=1e-5, atol=1e-5)
+
+
 def test_ema_warms_up_then_tracks():
     model = torch.nn.Linear(1, 1, bias=False)
     ema = EMA(model, decay=0.9999)

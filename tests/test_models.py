@@ -15,6 +15,20 @@ def test_shapes():
     assert inv(torch.randn(3, 2), torch.tensor([0, 3, 9]), torch.randn(3, 10)).shape == (3, 2)
 
 
+def test_one_noise_level_broadcasts_like_a_per_plan_copy():
+    """The sampler passes its step's noise level once, (1,): the same numbers as (B,) copies of it."""
+    torch.manual_seed(0)
+    offsets = torch.as_tensor(Schedule.parse("4x3,6x4").offsets)
+    dit = DiTPlanner(5, offsets, d_model=64, depth=2, cond_dim=32)
+    for block in dit.blocks:  # past adaLN-Zero's start, so the modulation matters
+        torch.nn.init.normal_(block.ada[-1].weight, std=0.1)
+    torch.nn.init.normal_(dit.out.weight, std=0.1)
+    x = torch.randn(6, 8, 5)
+    once = dit(x, torch.tensor([0.37]))
+    torch.testing.assert_close(once, dit(x, torch.full((6,), 0.37)), rtol=1e-6, atol=1e-6)
+    assert once.abs().max() > 0
+
+
 def test_adaln_zero_starts_at_zero_output():
     offsets = torch.as_tensor(Schedule.parse("2x5").offsets)
     dit = DiTPlanner(3, offsets, d_model=32, depth=2, cond_dim=16)
