@@ -76,8 +76,9 @@ class Compiled:
     """``module``'s forward through torch.compile, falling back to eager if inductor cannot build.
 
     The fallback is taken once, with a warning, on the first call that fails to compile (a
-    missing C compiler, an unsupported platform); the module and its weights are untouched, so
-    checkpoints never see the compiled wrapper.
+    missing C compiler, an unsupported platform); an evaluation graph on the CPU first retries
+    without inductor's C++ wrapper. The module and its weights are untouched, so checkpoints
+    never see the compiled wrapper.
     """
 
     def __init__(self, module: nn.Module, enabled: bool, device: str | torch.device, inference: bool = False,
@@ -85,6 +86,7 @@ class Compiled:
         self.module = module
         self.compiled: Callable | None = None
         self.config: dict = {}
+        self.mode: str | None = None
         kind = torch.device(device).type
         if enabled and _can_compile():
             if inference and kind == "cpu":
@@ -94,14 +96,16 @@ class Compiled:
                 # against oneDNN: about 15% off a DiT forward here, for a minute or more of extra cold compiling.
                 # Compilation happens at the first call, so the options are patched around the
                 # calls rather than passed here. Autotuning benchmarks every GEMM's candidates once
-                # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that.
+                # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that, and
+                # the C++ wrapper, which calls the graph's kernels without a Python frame per call
+                # (2-5% off a decision here, A/B in one process, for seconds more of compiling).
                 self.config = {"freezing": True}
                 if autotune:
                     self.config.update({"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
-                                        "max_autotune_report_choices_stats": False})
+                                        "max_autotune_report_choices_stats": False, "cpp_wrapper": True})
                     _quiet_autotune()
-            mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
-            self.compiled = torch.compile(module, dynamic=False, mode=mode)
+            self.mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
+            self.compiled = torch.compile(module, dynamic=False, mode=self.mode)
 
     @property
     def is_compiled(self) -> bool:
@@ -112,9 +116,14 @@ class Compiled:
             try:
                 with _inductor_config(self.config):
                     return self.compiled(*args)
-            except Exception as exc:  # inductor failed to build: run eagerly from now on
+            except Exception as exc:  # inductor failed to build: without the C++ wrapper, else eagerly
                 if not _is_compile_failure(exc):
                     raise
+                if self.config.pop("cpp_wrapper", False):
+                    log.warning("torch.compile failed with the C++ wrapper (%s): retrying %s without it",
+                                exc.__class__.__name__, type(self.module).__name__)
+                    self.compiled = torch.compile(self.module, dynamic=False, mode=self.mode)
+                    return self(*args)
                 log.warning("torch.compile failed (%s): running %s eagerly", exc.__class__.__name__,
                             type(self.module).__name__)
                 self.compiled = None

@@ -93,7 +93,7 @@ class PlanConfig:
     solver: str = "ddim"  # reverse process: "ddim" (DV) or "dpm++2m" (DPM-Solver++ 2M, fewer steps)
     precision: str = "auto"  # as train.precision; checkpoints are fp32 and evaluate in either
     compile: bool = True  # torch.compile the eval networks with frozen weights
-    autotune: bool = True  # CPU: autotune inductor's GEMM templates for them (faster decisions, longer compile)
+    autotune: bool = True  # CPU: autotune inductor's GEMM templates, C++ wrapper (faster decisions, longer compile)
 
 
 @dataclass

@@ -75,6 +75,24 @@ def test_a_failing_compiler_falls_back_to_eager_once(monkeypatch, caplog):
     assert len(calls) == 1  # never retried
 
 
+def test_a_failing_cpp_wrapper_is_dropped_before_eager(monkeypatch, caplog):
+    from torch._dynamo.exc import BackendCompilerFailed
+
+    model = _tiny_planner().eval()
+    fn = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False)
+    fn.config["cpp_wrapper"] = True  # as autotune=True sets it, without autotuning's compile time
+
+    def broken(*args, **kwargs):
+        raise BackendCompilerFailed("inductor", RuntimeError("C++ wrapper did not build"), None)
+
+    fn.compiled = broken
+    x, t = torch.randn(2, 6, 3), torch.rand(2)
+    with torch.no_grad():
+        torch.testing.assert_close(fn(x, t), model(x, t), atol=1e-5, rtol=1e-4)
+    assert fn.is_compiled and "cpp_wrapper" not in fn.config  # compiled again, with the Python wrapper
+    assert "retrying DiTPlanner without it" in caplog.text and "eagerly" not in caplog.text
+
+
 def test_compile_can_be_switched_off():
     assert not accel.Compiled(_tiny_planner(), enabled=False, device="cpu").is_compiled
     assert resolve("paper").train.compile and not resolve("smoke").train.compile
@@ -84,8 +102,8 @@ def test_inference_autotuning_is_a_switch():
     model = _tiny_planner().eval()
     tuned = accel.Compiled(model, enabled=True, device="cpu", inference=True)
     plain = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False)
-    assert tuned.config["freezing"] and tuned.config["max_autotune"]
-    assert plain.config == {"freezing": True}  # frozen weights, no GEMM autotuning
+    assert tuned.config["freezing"] and tuned.config["max_autotune"] and tuned.config["cpp_wrapper"]
+    assert plain.config == {"freezing": True}  # frozen weights, no GEMM autotuning, the Python wrapper
     x, t = torch.randn(4, 6, 3), torch.rand(4)
     with torch.no_grad():
         torch.testing.assert_close(plain(x, t), model(x, t), atol=1e-5, rtol=1e-4)
