@@ -5,14 +5,17 @@
     python benchmarks/bench_core.py --profile cpu --state-dims 60 --set plan.solver=dpm++2m
     python benchmarks/bench_core.py --set train.device=cuda --set plan.num_envs=50
 
-For each figure: the median milliseconds after warm-up (and compilation), the FLOPs of one
-call counted from the shapes (torch.utils.flop_counter on an eager fp32 copy of the same
-call), the achieved GFLOP/s and its fraction of this machine's fp32 and bf16 matmul peaks
-(2048^2 matmuls, measured in the same run). ``--vs-dv`` also runs DV's own code at the same
-config in a separate interpreter (../shared/peers/dv_bench.py; its README says how to lay DV
-out outside this repository) and reports the speed-up. Output: a Markdown table on stdout
-and, with ``--json``, the numbers. Random data stands in for a dataset: speed does not
-depend on its content.
+For each figure: the milliseconds after warm-up (and compilation), the FLOPs of one call
+counted from the shapes (torch.utils.flop_counter on an eager fp32 copy of the same call), the
+achieved GFLOP/s and its fraction of this machine's fp32 and bf16 matmul peaks (2048^2
+matmuls, measured in the same run). ``--vs-dv`` also runs DV's own code at the same config in
+a separate interpreter (../shared/peers/dv_bench.py; its README says how to lay DV out outside
+this repository) and reports the speed-up. The timing comes in ``--rounds``, each timing mdd
+and then DV: these machines are shared, and a slow spell skews a single pair of timings (DV's
+decision has measured anywhere from 600 to 970 ms here on one day), so a figure is the median
+over rounds and a speed-up the median of the rounds' ratios, with their range. Output: a
+Markdown table on stdout and, with ``--json``, the numbers (every round's among them). Random
+data stands in for a dataset: speed does not depend on its content.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
+from tqdm.auto import tqdm
 
 from mdd.config import parse_set_args, resolve
 from mdd.data.storage import Dataset
@@ -106,33 +110,45 @@ def build(profile: str, overrides: dict, state_dim: int, act_dim: int, schedule:
     return trainer, MCSSPlanner(trainer.agent, trainer.normalizer, device=cfg.train.device)
 
 
-def measure(profile: str, overrides: dict, state_dim: int, repeats: int, envs: int) -> dict:
-    _, act_dim, schedule = CONFIGS.get(state_dim, ("custom", 2, "4x31"))
-    trainer, planner = build(profile, overrides, state_dim, act_dim, schedule)
-    dev = trainer.cfg.train.device
-    sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
-    obs = torch.randn(envs, state_dim, device=dev)
-    train_ms = median_ms(trainer.train_step, repeats, sync=sync)
-    budget = trainer.critic_steps
-    trainer.critic_steps = 0  # past critic.steps (DV scores with its 200k-step critic): planner + inverse dynamics
-    late_ms = median_ms(trainer.train_step, repeats, sync=sync)
-    trainer.critic_steps = budget
-    decide_ms = median_ms(lambda: planner.act(obs), repeats, sync=sync)
-    # FLOPs from an eager fp32 twin: the same shapes, with every op visible to the counter.
-    eager = {**overrides, "train.compile": False, "plan.compile": False,
-             "train.precision": "fp32", "plan.precision": "fp32"}
-    twin_trainer, twin_planner = build(profile, eager, state_dim, act_dim, schedule)
-    train_flops = count_flops(twin_trainer.train_step)
-    decide_flops = count_flops(lambda: twin_planner.act(obs))
-    return {"state_dim": state_dim, "schedule": schedule, "batch_size": trainer.cfg.train.batch_size,
-            "candidates": trainer.cfg.plan.candidates, "sampling_steps": trainer.cfg.plan.sampling_steps,
-            "solver": trainer.cfg.plan.solver, "envs": envs,
-            "train_precision": str(trainer.dtype or torch.float32).replace("torch.", ""),
-            "plan_precision": str(planner.dtype or torch.float32).replace("torch.", ""),
-            "compiled": planner.denoiser.is_compiled,
-            "iteration_ms": round(train_ms, 1), "iteration_gflop": round(train_flops / 1e9, 1),
-            "iteration_without_critic_ms": round(late_ms, 1), "critic_steps": budget, "train_steps": trainer.cfg.train.steps,
-            "decision_ms": round(decide_ms, 1), "decision_gflop": round(decide_flops / 1e9, 1)}
+class Bench:
+    """One config's trainer and planner, built and compiled once, timed in rounds."""
+
+    def __init__(self, profile: str, overrides: dict, state_dim: int, envs: int):
+        _, act_dim, schedule = CONFIGS.get(state_dim, ("custom", 2, "4x31"))
+        self.state_dim, self.schedule = state_dim, schedule
+        self.trainer, self.planner = build(profile, overrides, state_dim, act_dim, schedule)
+        dev = self.trainer.cfg.train.device
+        self.sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
+        self.obs = torch.randn(envs, state_dim, device=dev)
+        # FLOPs from an eager fp32 twin: the same shapes, with every op visible to the counter.
+        eager = {**overrides, "train.compile": False, "plan.compile": False,
+                 "train.precision": "fp32", "plan.precision": "fp32"}
+        twin_trainer, twin_planner = build(profile, eager, state_dim, act_dim, schedule)
+        self.train_flops = count_flops(twin_trainer.train_step)
+        self.decide_flops = count_flops(lambda: twin_planner.act(self.obs))
+
+    def time_round(self, repeats: int) -> dict[str, float]:
+        trainer, planner = self.trainer, self.planner
+        train_ms = median_ms(trainer.train_step, repeats, sync=self.sync)
+        budget = trainer.critic_steps
+        trainer.critic_steps = 0  # past critic.steps (DV scores with its 200k-step critic): planner + inverse dynamics
+        late_ms = median_ms(trainer.train_step, repeats, sync=self.sync)
+        trainer.critic_steps = budget
+        decide_ms = median_ms(lambda: planner.act(self.obs), repeats, sync=self.sync)
+        return {"iteration_ms": train_ms, "iteration_without_critic_ms": late_ms, "decision_ms": decide_ms}
+
+    def row(self, rounds: list[dict[str, float]]) -> dict:
+        cfg, planner = self.trainer.cfg, self.planner
+        med = {k: round(statistics.median(r[k] for r in rounds), 1) for k in rounds[0]}
+        return {"state_dim": self.state_dim, "schedule": self.schedule, "batch_size": cfg.train.batch_size,
+                "candidates": cfg.plan.candidates, "sampling_steps": cfg.plan.sampling_steps,
+                "solver": cfg.plan.solver, "envs": len(self.obs),
+                "train_precision": str(self.trainer.dtype or torch.float32).replace("torch.", ""),
+                "plan_precision": str(planner.dtype or torch.float32).replace("torch.", ""),
+                "compiled": planner.denoiser.is_compiled, **med,
+                "iteration_gflop": round(self.train_flops / 1e9, 1), "decision_gflop": round(self.decide_flops / 1e9, 1),
+                "critic_steps": self.trainer.critic_steps, "train_steps": cfg.train.steps,
+                "rounds": [{k: round(v, 1) for k, v in r.items()} for r in rounds]}
 
 
 def run_dv(dv_src: str, python: str, threads: int) -> dict[int, dict]:
@@ -144,20 +160,27 @@ def run_dv(dv_src: str, python: str, threads: int) -> dict[int, dict]:
             for dim, (name, _, _) in CONFIGS.items() if name in by_task}
 
 
+def speedups(r: dict, fig: str) -> list[float]:
+    """DV's time over mdd's, round by round (each round times both, one after the other)."""
+    return [d[f"{fig}_ms"] / m[f"{fig}_ms"] for m, d in zip(r["rounds"], r.get("dv_rounds", []))]
+
+
 def table(rows: list[dict], peaks: dict[str, float], machine: str) -> str:
-    lines = [f"Machine: {machine}. Matmul peak (2048^2): fp32 {peaks['fp32']:.0f} GFLOP/s, "
-             f"bf16 {peaks['bf16']:.0f} GFLOP/s.", "",
-             "| figure | state dim | precision | ms (median) | GFLOP | GFLOP/s | % fp32 peak | % bf16 peak | DV ms | speed-up vs DV |",
+    n = len(rows[0]["rounds"])
+    lines = [f"Machine: {machine}. Matmul peak (2048^2, median of {n} rounds): fp32 {peaks['fp32']:.0f} GFLOP/s, "
+             f"bf16 {peaks['bf16']:.0f} GFLOP/s. Times: medians over {n} rounds (each the median of its repeats); "
+             "speed-up: the median of the rounds' DV/mdd ratios [lowest, highest].", "",
+             "| figure | state dim | precision | ms | GFLOP | GFLOP/s | % fp32 peak | % bf16 peak | DV ms | speed-up vs DV |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for fig, prec in (("iteration", r["train_precision"]), ("decision", r["plan_precision"])):
             ms, gflop = r[f"{fig}_ms"], r[f"{fig}_gflop"]
             rate = gflop / ms * 1000
-            dv = r.get(f"dv_{fig}_ms")
+            dv, ratios = r.get(f"dv_{fig}_ms"), speedups(r, fig)
+            speed = f"{statistics.median(ratios):.1f}x [{min(ratios):.1f}, {max(ratios):.1f}]" if ratios else "-"
             lines.append(f"| {'training iteration' if fig == 'iteration' else 'MCSS decision'} | {r['state_dim']} | "
                          f"{prec} | {ms:.1f} | {gflop:.1f} | {rate:.0f} | {100 * rate / peaks['fp32']:.0f}% | "
-                         f"{100 * rate / peaks['bf16']:.0f}% | {dv if dv else '-'} | "
-                         f"{f'{dv / ms:.1f}x' if dv else '-'} |")
+                         f"{100 * rate / peaks['bf16']:.0f}% | {dv if dv else '-'} | {speed} |")
     for r in rows:
         share = r["critic_steps"] / r["train_steps"]
         mean = share * r["iteration_ms"] + (1 - share) * r["iteration_without_critic_ms"]
@@ -175,6 +198,7 @@ def main() -> None:
     p.add_argument("--state-dims", type=int, nargs="+", default=[4, 60])
     p.add_argument("--envs", type=int, default=1, help="environments per MCSS decision")
     p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("--rounds", type=int, default=5, help="rounds of timing, mdd and DV interleaved")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--vs-dv", action="store_true", help="also time DV's own code (needs --dv-src)")
@@ -188,14 +212,27 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     overrides = {"train.threads": args.threads, **parse_set_args(args.set)}
     device = resolve(args.profile, overrides=overrides).train.device
-    peaks = {"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)}
-    rows = [measure(args.profile, overrides, dim, args.repeats, args.envs) for dim in args.state_dims]
-    if args.vs_dv:
-        dv = run_dv(args.dv_src, args.dv_python, args.threads)
-        for r in rows:
+    benches = [Bench(args.profile, overrides, dim, args.envs) for dim in args.state_dims]
+    for bench in benches:  # compile and warm up before the first round
+        bench.time_round(repeats=2)
+    # Rounds interleave mdd and DV, so a slow spell of this shared machine hits both alike.
+    timings: list[list[dict]] = [[] for _ in benches]
+    dv_timings: list[dict[int, dict]] = []
+    peak_rounds: list[dict[str, float]] = []
+    for i in tqdm(range(args.rounds), desc="rounds", disable=args.rounds == 1):
+        peak_rounds.append({"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)})
+        for bench, rounds in zip(benches, timings):
+            rounds.append(bench.time_round(args.repeats))
+        if args.vs_dv:
+            dv_timings.append(run_dv(args.dv_src, args.dv_python, args.threads))
+    peaks = {k: statistics.median(p[k] for p in peak_rounds) for k in ("fp32", "bf16")}
+    rows = [bench.row(rounds) for bench, rounds in zip(benches, timings)]
+    for r in rows:
+        dim = r["state_dim"]
+        if dv_timings and dim in dv_timings[0]:
+            r["dv_rounds"] = [d[dim] for d in dv_timings]
             for fig in ("iteration", "decision"):
-                if r["state_dim"] in dv:
-                    r[f"dv_{fig}_ms"] = dv[r["state_dim"]][f"{fig}_ms"]
+                r[f"dv_{fig}_ms"] = round(statistics.median(d[f"{fig}_ms"] for d in r["dv_rounds"]), 1)
     machine = (torch.cuda.get_device_name() if device.startswith("cuda") else
                f"{cpu_name()}, {args.threads} threads") + f", torch {torch.__version__}"
     print(table(rows, peaks, machine))
