@@ -219,7 +219,7 @@ def main() -> None:
     timings: list[list[dict]] = [[] for _ in benches]
     dv_timings: list[dict[int, dict]] = []
     peak_rounds: list[dict[str, float]] = []
-    for i in tqdm(range(args.rounds), desc="rounds", disable=args.rounds == 1):
+    for _ in tqdm(range(args.rounds), desc="rounds", disable=args.rounds == 1):
         peak_rounds.append({"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)})
         for bench, rounds in zip(benches, timings):
             rounds.append(bench.time_round(args.repeats))

@@ -62,12 +62,11 @@ def main() -> None:
     late = steps >= args.warmup
     slope = np.polyfit(steps[late], rss[late], 1)[0] * 1000
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    after_warmup = rss[late][0]
     machine = f"{cpu_name()}, {args.threads} threads, torch {torch.__version__}"
     print(f"Machine: {machine}. Profile {args.profile}, state dim {args.state_dim}, {args.steps} steps.\n")
     print("| peak RSS | RSS at step 0 | after warm-up (step %d) | at the end | growth after warm-up |" % steps[late][0])
     print("|---|---|---|---|---|")
-    print(f"| {peak:.0f} MB | {rss[0]:.0f} MB | {after_warmup:.0f} MB | {rss[-1]:.0f} MB | "
+    print(f"| {peak:.0f} MB | {rss[0]:.0f} MB | {rss[late][0]:.0f} MB | {rss[-1]:.0f} MB | "
           f"{slope:+.1f} MB per 1,000 steps |")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "profile": args.profile, "state_dim": args.state_dim,

@@ -75,7 +75,7 @@ def test_a_failing_compiler_falls_back_to_eager_once(monkeypatch, caplog):
     assert len(calls) == 1  # never retried
 
 
-def test_a_failing_cpp_wrapper_is_dropped_before_eager(monkeypatch, caplog):
+def test_a_failing_cpp_wrapper_is_dropped_before_eager(caplog):
     from torch._dynamo.exc import BackendCompilerFailed
 
     model = _tiny_planner().eval()
