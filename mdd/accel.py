@@ -76,8 +76,8 @@ class Compiled:
     """``module``'s forward through torch.compile, falling back to eager if inductor cannot build.
 
     The fallback is taken once, with a warning, on the first call that fails to compile (a
-    missing C compiler, an unsupported platform); an evaluation graph on the CPU first retries
-    without inductor's C++ wrapper. The module and its weights are untouched, so checkpoints
+    missing C compiler, an unsupported platform); a graph with inductor's C++ wrapper first
+    retries without it. The module and its weights are untouched, so checkpoints
     never see the compiled wrapper.
     """
 
@@ -85,7 +85,8 @@ class Compiled:
                  autotune: bool = True):
         self.module = module
         self.compiled: Callable | None = None
-        self.config: dict = {}
+        self.config: dict = {}  # inductor options patched around each call
+        self.options: dict = {}  # inductor options given to torch.compile
         self.mode: str | None = None
         kind = torch.device(device).type
         if enabled and _can_compile():
@@ -104,30 +105,46 @@ class Compiled:
                     self.config.update({"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
                                         "max_autotune_report_choices_stats": False, "cpp_wrapper": True})
                     _quiet_autotune()
+            elif not inference and kind == "cpu":
+                # Training graphs get the C++ wrapper as a compile option (their backward compiles at
+                # the first backward call, outside any patch around the forward): about 3% off a
+                # cpu-profile iteration (A/B in one process, 1 thread), none at the paper's, no slower to compile.
+                self.options = {"cpp_wrapper": True}
             self.mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
-            self.compiled = torch.compile(module, dynamic=False, mode=self.mode)
+            self._compile()
+
+    def _compile(self) -> None:
+        self.compiled = torch.compile(self.module, dynamic=False, mode=self.mode, options=self.options or None)
 
     @property
     def is_compiled(self) -> bool:
         return self.compiled is not None
 
     def __call__(self, *args):
-        if self.compiled is not None:
+        while self.compiled is not None:
             try:
                 with _inductor_config(self.config):
                     return self.compiled(*args)
-            except Exception as exc:  # inductor failed to build: without the C++ wrapper, else eagerly
-                if not _is_compile_failure(exc):
+            except Exception as exc:
+                if not self.recover(exc):
                     raise
-                if self.config.pop("cpp_wrapper", False):
-                    log.warning("torch.compile failed with the C++ wrapper (%s): retrying %s without it",
-                                exc.__class__.__name__, type(self.module).__name__)
-                    self.compiled = torch.compile(self.module, dynamic=False, mode=self.mode)
-                    return self(*args)
-                log.warning("torch.compile failed (%s): running %s eagerly", exc.__class__.__name__,
-                            type(self.module).__name__)
-                self.compiled = None
         return self.module(*args)
+
+    def recover(self, exc: Exception) -> bool:
+        """After ``exc`` from the compiled graph (its forward here, or a training graph's backward,
+        which compiles at the first backward call): True if inductor failed to build and this has
+        stepped down, first to the Python wrapper, then to eager, so that the caller can retry."""
+        if self.compiled is None or not _is_compile_failure(exc):
+            return False
+        name = type(self.module).__name__
+        if self.config.pop("cpp_wrapper", False) | self.options.pop("cpp_wrapper", False):
+            log.warning("torch.compile failed with the C++ wrapper (%s): retrying %s without it",
+                        exc.__class__.__name__, name)
+            self._compile()
+        else:
+            log.warning("torch.compile failed (%s): running %s eagerly", exc.__class__.__name__, name)
+            self.compiled = None
+        return True
 
 
 def _quiet_autotune() -> None:

@@ -40,15 +40,20 @@ class VPSDE:
         """DV's grid: ``steps`` uniform intervals from t=1 down to t_eps."""
         return [1.0 - (1.0 - self.t_eps) * i / steps for i in range(steps + 1)]
 
-    def loss(self, model: nn.Module, x0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        b = x0.shape[0]
-        t = self.t_eps + (1 - self.t_eps) * torch.rand(b, generator=generator, device=x0.device)
-        noise = torch.randn(x0.shape, generator=generator, device=x0.device)
+    def draw(self, x0: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A training batch's randomness: noise levels t (B,) and the noise (like x0)."""
+        t = self.t_eps + (1 - self.t_eps) * torch.rand(x0.shape[0], generator=generator, device=x0.device)
+        return t, torch.randn(x0.shape, generator=generator, device=x0.device)
+
+    def denoising_loss(self, model: nn.Module, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         alpha, sigma = self.alpha_sigma(t)
         xt = alpha[:, None, None] * x0 + sigma[:, None, None] * noise
         xt[:, 0] = x0[:, 0]
         pred = model(xt, t)
         return F.mse_loss(pred[:, 1:].float(), noise[:, 1:])
+
+    def loss(self, model: nn.Module, x0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.denoising_loss(model, x0, *self.draw(x0, generator))
 
     @torch.no_grad()
     def sample(self, model: nn.Module, first: torch.Tensor, horizon: int, steps: int,
@@ -112,14 +117,21 @@ class DDPM:
         self.sigma = (1 - alpha**2).sqrt().float()
         self._alpha, self._sigma = alpha.tolist(), (1 - alpha**2).sqrt().tolist()
 
-    def loss(self, model: nn.Module, a0: torch.Tensor, cond: torch.Tensor,
-             generator: torch.Generator | None = None) -> torch.Tensor:
-        k = torch.randint(self.steps, (a0.shape[0],), generator=generator, device=a0.device)
-        noise = torch.randn(a0.shape, generator=generator, device=a0.device)
+    def draw(self, a0: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A training batch's randomness: DDPM steps k (B,) and the noise (like a0)."""
         if self.alpha.device != a0.device:  # moved once, not at every training step
             self.alpha, self.sigma = self.alpha.to(a0.device), self.sigma.to(a0.device)
+        k = torch.randint(self.steps, (a0.shape[0],), generator=generator, device=a0.device)
+        return k, torch.randn(a0.shape, generator=generator, device=a0.device)
+
+    def denoising_loss(self, model: nn.Module, a0: torch.Tensor, cond: torch.Tensor, k: torch.Tensor,
+                       noise: torch.Tensor) -> torch.Tensor:
         alpha, sigma = self.alpha[k][:, None], self.sigma[k][:, None]
         return F.mse_loss(model(alpha * a0 + sigma * noise, k, cond).float(), noise)
+
+    def loss(self, model: nn.Module, a0: torch.Tensor, cond: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.denoising_loss(model, a0, cond, *self.draw(a0, generator))
 
     def sample_grid(self, sampling_steps: int | None = None) -> list[int]:
         """DV's sampling indices, from the noisiest level down: index i of the update goes grid[i] -> grid[i-1]."""

@@ -2,7 +2,8 @@
 
 One iteration samples one batch of window starts and takes one Adam step on each network
 (the planner's denoising loss, the critic's MSE to the normalized value, the inverse
-dynamics' DDPM loss). All randomness after initialization flows from one torch.Generator whose
+dynamics' DDPM loss). The three losses are one module, so that torch.compile builds one
+forward and one backward graph for the iteration rather than three of each. All randomness after initialization flows from one torch.Generator whose
 state is checkpointed, so a resumed run ends with the same weights as an uninterrupted one.
 """
 
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 from torch.optim.lr_scheduler import CosineAnnealingLR, LambdaLR
 from tqdm.auto import tqdm
@@ -53,6 +55,36 @@ def _adam(params, lr: float, device: str) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
+Batch = tuple[torch.Tensor, ...]
+
+
+class IterationLosses(nn.Module):
+    """One iteration's losses, each network's from its own batch; a batch given as None is skipped.
+
+    planner: (plans, t, noise); critic: (plans, values); invdyn: (actions, cond, k, noise). The
+    randomness is drawn outside (eagerly, in the generator's order), so the compiled graph holds
+    only deterministic work: the noising, the three networks and their MSEs. The networks'
+    parameters are disjoint, so one backward of the summed losses gives each its own gradient.
+    """
+
+    def __init__(self, agent: Agent):
+        super().__init__()
+        self.planner, self.critic, self.invdyn = agent.planner, agent.critic, agent.invdyn
+        self.sde, self.ddpm = agent.sde, agent.ddpm
+
+    def forward(self, planner: Batch | None, critic: Batch | None, invdyn: Batch | None) -> dict[str, torch.Tensor]:
+        out = {}
+        if planner is not None:
+            out["loss/planner"] = self.sde.denoising_loss(self.planner, *planner)
+        if critic is not None:
+            plans, values = critic
+            out["loss/critic"] = F.mse_loss(self.critic(plans).float(), values)
+        if invdyn is not None:
+            actions, cond, k, noise = invdyn
+            out["loss/invdyn"] = self.ddpm.denoising_loss(self.invdyn, actions, cond, k, noise)
+        return out
+
+
 class Trainer:
     """The planner's trainer. One iteration = one Adam step on each network, in ``train.precision``, networks compiled
     with ``train.compile``. Losses stay on the device; ``train_step`` returns them as 0-d tensors
@@ -71,8 +103,7 @@ class Trainer:
         self.windows = WindowDataset(dataset, schedule, task.value, task.rebase_dims, device=dev)
         self.agent = Agent(cfg, schedule, dataset.obs_dim, dataset.act_dim, device=dev)
         a = self.agent
-        self.planner_fn, self.critic_fn, self.invdyn_fn = (accel.Compiled(m, cfg.train.compile, dev)
-                                                           for m in (a.planner, a.critic, a.invdyn))
+        self.losses_fn = accel.Compiled(IterationLosses(a), cfg.train.compile, dev)
         steps = cfg.train.steps
         self.critic_steps = min(cfg.critic.steps or steps, steps)
         self.opt_planner = _adam(a.planner.parameters(), cfg.planner.lr, dev)
@@ -101,44 +132,45 @@ class Trainer:
 
     def train_step(self) -> dict[str, torch.Tensor]:
         a, g = self.agent, self.generator
-        dev = self.cfg.train.device
         starts = self.windows.sample_starts(self.cfg.train.batch_size, g)
         plans, values = self.windows.planner_batch(starts)
-        out = {}
-
-        with accel.autocast(self.dtype, dev):
-            loss_planner = a.sde.loss(self.planner_fn, plans, g)
-        self.opt_planner.zero_grad(set_to_none=True)
-        loss_planner.backward()
-        self.opt_planner.step()
-        self.sched_planner.step()
+        planner = (plans, *a.sde.draw(plans, g))
+        with_critic = self.step < self.critic_steps
+        steps = [(self.opt_planner, self.sched_planner), (self.opt_invdyn, self.sched_invdyn)]
+        if with_critic:
+            steps.append((self.opt_critic, self.sched_critic))
+        losses = self._update(steps, planner, (plans, values) if with_critic else None, self._invdyn_batch())
         a.planner_ema.update(a.planner)
-        out["loss/planner"] = loss_planner.detach()
-
-        if self.step < self.critic_steps:
-            with accel.autocast(self.dtype, dev):
-                loss_critic = F.mse_loss(self.critic_fn(plans).float(), values)
-            self.opt_critic.zero_grad(set_to_none=True)
-            loss_critic.backward()
-            self.opt_critic.step()
-            self.sched_critic.step()
-            out["loss/critic"] = loss_critic.detach()
-
-        inv = self.cfg.invdyn
-        for _ in range(inv.updates_per_step):
-            policy_starts = self.windows.sample_policy_starts(inv.batch_size or self.cfg.train.batch_size, g)
-            cond, actions = self.windows.inverse_dynamics_batch(policy_starts)
-            with accel.autocast(self.dtype, dev):
-                loss_invdyn = a.ddpm.loss(self.invdyn_fn, actions, cond, g)
-            self.opt_invdyn.zero_grad(set_to_none=True)
-            loss_invdyn.backward()
-            self.opt_invdyn.step()
-            self.sched_invdyn.step()
+        a.invdyn_ema.update(a.invdyn)
+        for _ in range(self.cfg.invdyn.updates_per_step - 1):
+            losses |= self._update([(self.opt_invdyn, self.sched_invdyn)], None, None, self._invdyn_batch())
             a.invdyn_ema.update(a.invdyn)
-        out["loss/invdyn"] = loss_invdyn.detach()
-
         self.step += 1
-        return out
+        return {k: v.detach() for k, v in losses.items()}
+
+    def _invdyn_batch(self) -> Batch:
+        g = self.generator
+        starts = self.windows.sample_policy_starts(self.cfg.invdyn.batch_size or self.cfg.train.batch_size, g)
+        cond, actions = self.windows.inverse_dynamics_batch(starts)
+        return (actions, cond, *self.agent.ddpm.draw(actions, g))
+
+    def _update(self, steps: list, *batches: Batch | None) -> dict[str, torch.Tensor]:
+        """One Adam step of each (optimizer, scheduler) in ``steps`` on the losses of ``batches``."""
+        while True:
+            with accel.autocast(self.dtype, self.cfg.train.device):
+                losses = self.losses_fn(*batches)
+            for opt, _ in steps:
+                opt.zero_grad(set_to_none=True)
+            try:
+                sum(losses.values()).backward()
+                break
+            except Exception as exc:  # the backward graph compiles here, at its first call
+                if not self.losses_fn.recover(exc):
+                    raise
+        for opt, sched in steps:
+            opt.step()
+            sched.step()
+        return losses
 
     def state_dict(self, extra: dict) -> dict:
         return {

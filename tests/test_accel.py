@@ -67,6 +67,8 @@ def test_a_failing_compiler_falls_back_to_eager_once(monkeypatch, caplog):
 
     model = _tiny_planner()
     fn = accel.Compiled(model, enabled=True, device="cpu")
+    assert fn.options == {"cpp_wrapper": True}  # a CPU training graph: tested below, dropped first
+    fn.options = {}
     fn.compiled = broken
     x, t = torch.randn(2, 6, 3), torch.rand(2)
     torch.testing.assert_close(fn(x, t), model(x, t))
@@ -108,3 +110,33 @@ def test_inference_autotuning_is_a_switch():
     with torch.no_grad():
         torch.testing.assert_close(plain(x, t), model(x, t), atol=1e-5, rtol=1e-4)
     assert resolve("cpu").plan.autotune and not resolve("quick").plan.autotune
+
+
+def test_a_backward_graph_that_fails_to_build_falls_back_to_eager(umaze_dataset_path, caplog):
+    """A training graph's backward compiles at the first backward call, outside the forward's
+    fallback: the trainer recovers there too, and the step is the eager step."""
+    from torch._dynamo.exc import BackendCompilerFailed
+
+    from mdd.data import storage
+    from mdd.tasks import get_task
+    from mdd.train import Trainer
+
+    class FailingBackward(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x.clone()
+
+        @staticmethod
+        def backward(ctx, grad):
+            raise BackendCompilerFailed("inductor", RuntimeError("backward did not build"), None)
+
+    task, ds = get_task("maze2d-umaze"), storage.load(umaze_dataset_path)
+    cfg = resolve("smoke", overrides={"train.precision": "fp32"})
+    trainer, reference = (Trainer(task, Schedule.parse("2x10,4x21"), cfg, ds) for _ in range(2))
+    fn = trainer.losses_fn
+    fn.compiled = lambda *batches: {k: FailingBackward.apply(v) for k, v in fn.module(*batches).items()}
+    out, expected = trainer.train_step(), reference.train_step()
+    assert not fn.is_compiled and "running IterationLosses eagerly" in caplog.text
+    assert {k: v.item() for k, v in out.items()} == {k: v.item() for k, v in expected.items()}
+    for p, q in zip(trainer.agent.planner.parameters(), reference.agent.planner.parameters()):
+        torch.testing.assert_close(p, q, atol=0, rtol=0)

@@ -125,3 +125,45 @@ def test_the_inverse_dynamics_takes_its_own_updates_and_batch(tmp_path, umaze_da
         resolve("smoke", overrides={"invdyn.updates_per_step": 0})
     with pytest.raises(ConfigError, match="invdyn.batch_size=-1 must be >= 0"):
         resolve("smoke", overrides={"invdyn.batch_size": -1})
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_one_backward_of_the_summed_losses_is_three_separate_updates(umaze_dataset_path, compiled):
+    """The iteration's losses run as one module with one backward: the same weights as one
+    update per network, each drawing its randomness from the generator in the same order."""
+    import torch.nn.functional as F
+
+    from mdd.train import Trainer
+
+    task = get_task("maze2d-umaze")
+    cfg = resolve("smoke", overrides={"train.compile": compiled, "train.precision": "fp32",
+                                      "invdyn.updates_per_step": 2})
+    ds = storage.load(umaze_dataset_path)
+    merged, separate = (Trainer(task, Schedule.parse("2x10,4x21"), cfg, ds) for _ in range(2))
+    for _ in range(2):
+        out = merged.train_step()
+        a, g, w = separate.agent, separate.generator, separate.windows
+        plans, values = w.planner_batch(w.sample_starts(cfg.train.batch_size, g))
+        for loss, opt, sched in ((lambda: a.sde.loss(a.planner, plans, g), separate.opt_planner, separate.sched_planner),
+                                 (lambda: F.mse_loss(a.critic(plans), values), separate.opt_critic, separate.sched_critic)):
+            opt.zero_grad()
+            loss().backward()
+            opt.step()
+            sched.step()
+        for _ in range(2):
+            cond, actions = w.inverse_dynamics_batch(w.sample_policy_starts(cfg.train.batch_size, g))
+            separate.opt_invdyn.zero_grad()
+            loss_invdyn = a.ddpm.loss(a.invdyn, actions, cond, g)
+            loss_invdyn.backward()
+            separate.opt_invdyn.step()
+            separate.sched_invdyn.step()
+        torch.testing.assert_close(out["loss/invdyn"], loss_invdyn.detach(), atol=1e-5, rtol=1e-4)
+    # Eager, the merged update is bitwise the separate ones. Compiled, float noise in gradients
+    # that are zero in exact arithmetic (the key biases under softmax) is normalized by Adam into
+    # steps up to the learning rate: there, weights agree to a few Adam steps.
+    steps_bound = 4 * max(cfg.planner.lr, cfg.critic.lr, cfg.invdyn.lr)
+    tol = {"atol": steps_bound, "rtol": 0} if compiled else {"atol": 0, "rtol": 0}
+    for net in ("planner", "critic", "invdyn"):
+        for (name, p), q in zip(getattr(merged.agent, net).state_dict().items(),
+                                getattr(separate.agent, net).state_dict().values()):
+            torch.testing.assert_close(p, q, **tol, msg=f"{net}.{name}")
