@@ -3,8 +3,9 @@
 One iteration samples one batch of window starts and takes one Adam step on each network
 (the planner's denoising loss, the critic's MSE to the normalized value, the inverse
 dynamics' DDPM loss). The three losses are one module, so that torch.compile builds one
-forward and one backward graph for the iteration rather than three of each. All randomness after initialization flows from one torch.Generator whose
-state is checkpointed, so a resumed run ends with the same weights as an uninterrupted one.
+forward and one backward graph for the iteration rather than three of each. All randomness
+after initialization flows from one torch.Generator whose state is checkpointed, so a resumed
+run ends with the same weights as an uninterrupted one.
 """
 
 from __future__ import annotations
