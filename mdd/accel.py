@@ -95,8 +95,8 @@ class Compiled:
                 # networks never change. With frozen weights inductor's own CPU GEMM templates
                 # (AMX/AVX-512 micro-kernels, bias and activations fused in) can be autotuned
                 # against oneDNN: about 15% off a DiT forward here, for a minute or more of extra cold compiling.
-                # Compilation happens at the first call, so the options are patched around the
-                # calls rather than passed here. Autotuning benchmarks every GEMM's candidates once
+                # Compilation happens at the first call, and an inference graph has no backward, so
+                # these are patched around the calls. Autotuning benchmarks every GEMM's candidates once
                 # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that, and
                 # the C++ wrapper, which calls the graph's kernels without a Python frame per call
                 # (2-5% off a decision here, A/B in one process, for seconds more of compiling).

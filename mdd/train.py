@@ -114,6 +114,9 @@ class Trainer:
         self.sched_invdyn = CosineAnnealingLR(self.opt_invdyn, T_max=steps * cfg.invdyn.updates_per_step)
         self.sched_critic = (CosineAnnealingLR(self.opt_critic, T_max=steps) if cfg.critic.lr_schedule == "cosine"
                              else LambdaLR(self.opt_critic, lambda _: 1.0))
+        self._optimizers = {"loss/planner": (self.opt_planner, self.sched_planner),
+                            "loss/critic": (self.opt_critic, self.sched_critic),
+                            "loss/invdyn": (self.opt_invdyn, self.sched_invdyn)}
         self.generator = torch.Generator(device=dev).manual_seed(cfg.train.seed)
         self.step = 0
 
@@ -136,15 +139,12 @@ class Trainer:
         starts = self.windows.sample_starts(self.cfg.train.batch_size, g)
         plans, values = self.windows.planner_batch(starts)
         planner = (plans, *a.sde.draw(plans, g))
-        with_critic = self.step < self.critic_steps
-        steps = [(self.opt_planner, self.sched_planner), (self.opt_invdyn, self.sched_invdyn)]
-        if with_critic:
-            steps.append((self.opt_critic, self.sched_critic))
-        losses = self._update(steps, planner, (plans, values) if with_critic else None, self._invdyn_batch())
+        critic = (plans, values) if self.step < self.critic_steps else None
+        losses = self._update(planner, critic, self._invdyn_batch())
         a.planner_ema.update(a.planner)
         a.invdyn_ema.update(a.invdyn)
         for _ in range(self.cfg.invdyn.updates_per_step - 1):
-            losses |= self._update([(self.opt_invdyn, self.sched_invdyn)], None, None, self._invdyn_batch())
+            losses |= self._update(None, None, self._invdyn_batch())
             a.invdyn_ema.update(a.invdyn)
         self.step += 1
         return {k: v.detach() for k, v in losses.items()}
@@ -155,11 +155,12 @@ class Trainer:
         cond, actions = self.windows.inverse_dynamics_batch(starts)
         return (actions, cond, *self.agent.ddpm.draw(actions, g))
 
-    def _update(self, steps: list, *batches: Batch | None) -> dict[str, torch.Tensor]:
-        """One Adam step of each (optimizer, scheduler) in ``steps`` on the losses of ``batches``."""
+    def _update(self, *batches: Batch | None) -> dict[str, torch.Tensor]:
+        """One Adam step of each network whose batch is given, on its loss."""
         while True:
             with accel.autocast(self.dtype, self.cfg.train.device):
                 losses = self.losses_fn(*batches)
+            steps = [self._optimizers[name] for name in losses]
             for opt, _ in steps:
                 opt.zero_grad(set_to_none=True)
             try:
