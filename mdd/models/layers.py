@@ -8,6 +8,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from mdd import kernels
+
 
 def sinusoidal(positions: torch.Tensor, dim: int, max_period: float = 10_000.0,
                integer_frequencies: bool = False) -> torch.Tensor:
@@ -101,16 +103,23 @@ class SelfAttention(nn.Module):
 
 
 class TanhGELU(nn.Module):
-    """GELU, tanh approximation (DV's). Compiled, it is written as x * sigmoid(2z), the same
-    function (0.5 (1 + tanh z) = sigmoid(2z)): inductor's CPU code for sigmoid, forward and
-    backward, is about twice as fast as its tanh, and this is the widest activation of every
-    block. (Left as F.gelu, inductor fuses it into oneDNN's matmul as a tanh post-op, which
-    measured slower still.)"""
+    """GELU, tanh approximation (DV's), the widest activation of every block.
+
+    Eager, it is ``F.gelu``. Compiled, it is x * sigmoid(2z), the same function
+    (0.5 (1 + tanh z) = sigmoid(2z)), for which inductor's CPU code is about twice as fast as
+    for its tanh; in training graphs on CPU it is mdd's own kernel where that was built
+    (mdd.kernels: AVX-512), forward and backward. Inference graphs keep inductor's code, which
+    overwrites the matmul's output in place: the kernel's fresh output buffer measured 6-9%
+    slower per MCSS decision. (Left as F.gelu, inductor fuses it into oneDNN's matmul as a tanh
+    post-op, which measured slower still.)"""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if torch.compiler.is_compiling():
-            return x * torch.sigmoid(_GELU_2C * (x + 0.044715 * x * x * x))
-        return F.gelu(x, approximate="tanh")
+        if not torch.compiler.is_compiling():
+            return F.gelu(x, approximate="tanh")
+        if (kernels.loaded() and torch.is_grad_enabled() and x.device.type == "cpu"
+                and x.dtype in (torch.float32, torch.bfloat16)):
+            return kernels.gelu_tanh(x)
+        return x * torch.sigmoid(_GELU_2C * (x + 0.044715 * x * x * x))
 
 
 _GELU_2C = 2 * math.sqrt(2 / math.pi)

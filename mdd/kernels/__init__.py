@@ -1,0 +1,98 @@
+"""Hand-written CPU kernels that inductor's generated code cannot match, built once per machine.
+
+Today one: the tanh-approximated GELU, forward and backward (``gelu_tanh.cpp``). Inductor writes
+it with a 1-ULP library exp and an IEEE divide per element; it is the widest elementwise op of
+every DiT and critic block, and on an AVX-512 CPU the kernel here computes it a few fp32 ULP from
+the exact value at well under inductor's cost. Compiled graphs call it as an opaque op, so it
+is used only where it wins (x86 with AVX-512) and only under torch.compile; eager code keeps
+``F.gelu``.
+
+The source is compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 10 s) and
+cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build it (no compiler) keeps
+inductor's own code, with one warning; ``MDD_NO_KERNELS=1`` turns the kernels off.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import platform
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+_SOURCE = Path(__file__).with_name("gelu_tanh.cpp")
+_loaded = False  # read by TanhGELU's forward while dynamo traces it: a plain global, guarded as a constant
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def worthwhile() -> bool:
+    """The kernels beat inductor's code only with AVX-512 (the scalar fallback is for correctness)."""
+    return platform.machine() in ("x86_64", "AMD64") and {"avx512f", "avx512bw", "avx512dq"} <= _cpu_flags()
+
+
+@functools.lru_cache(maxsize=1)
+def prepare() -> bool:
+    """Build (or load from the cache) and register the kernels; True if compiled graphs should use them."""
+    global _loaded
+    if os.environ.get("MDD_NO_KERNELS") or not worthwhile():
+        return False
+    try:
+        _build()
+    except Exception as exc:  # no compiler, no ninja, a read-only cache dir: inductor's code still works
+        log.warning("mdd's CPU kernels did not build (%s: %s); using inductor's code instead",
+                    type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+        return False
+    _loaded = True
+    return True
+
+
+def loaded() -> bool:
+    return _loaded
+
+
+def _build() -> None:
+    from torch.utils.cpp_extension import load
+
+    if not hasattr(torch.ops.mdd, "gelu_tanh"):
+        load(name="mdd_kernels", sources=[str(_SOURCE)], extra_cflags=["-O3", "-fopenmp"],
+             extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
+    _register_python_side()
+
+
+@functools.lru_cache(maxsize=1)
+def _register_python_side() -> None:
+    @torch.library.register_fake("mdd::gelu_tanh")
+    def _(x):
+        return torch.empty_like(x, memory_format=torch.contiguous_format)
+
+    @torch.library.register_fake("mdd::gelu_tanh_backward")
+    def _(grad, x):
+        return torch.empty_like(x, memory_format=torch.contiguous_format)
+
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(inputs[0])
+
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        return torch.ops.mdd.gelu_tanh_backward(grad, x)
+
+    torch.library.register_autograd("mdd::gelu_tanh", backward, setup_context=setup_context)
+
+
+def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
+    """GELU (tanh approximation) through the kernel; needs ``prepare()`` to have returned True."""
+    return torch.ops.mdd.gelu_tanh(x)

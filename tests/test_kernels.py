@@ -1,0 +1,107 @@
+"""mdd's own CPU kernel (the tanh GELU): the same function as F.gelu, forward and backward, and
+used by compiled training graphs only."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mdd import accel, kernels
+from mdd.models.layers import mlp
+
+needs_kernels = pytest.mark.skipif(not kernels.prepare(), reason="mdd.kernels is used only on x86 CPUs with AVX-512")
+
+
+def _gelu64(x: torch.Tensor) -> torch.Tensor:
+    return F.gelu(x.double(), approximate="tanh")
+
+
+def _inputs(dtype: torch.dtype) -> torch.Tensor:
+    torch.manual_seed(0)
+    x = 4 * torch.randn(10_007)  # not a multiple of 16: the scalar tail runs too
+    x[:6] = torch.tensor([0.0, -30.0, 30.0, -100.0, 100.0, 1e-30])  # saturated ends, a tiny value
+    return x.to(dtype)
+
+
+def test_a_machine_that_cannot_build_the_kernels_keeps_inductors_code(monkeypatch, caplog):
+    def no_compiler():
+        raise OSError("gcc: not found")
+
+    monkeypatch.setattr(kernels, "worthwhile", lambda: True)
+    monkeypatch.setattr(kernels, "_build", no_compiler)
+    monkeypatch.delenv("MDD_NO_KERNELS", raising=False)
+    with caplog.at_level("WARNING"):
+        assert kernels.prepare.__wrapped__() is False
+    assert "did not build (OSError: gcc: not found)" in caplog.text
+    monkeypatch.setenv("MDD_NO_KERNELS", "1")
+    assert kernels.prepare.__wrapped__() is False
+
+
+@needs_kernels
+def test_forward_is_gelu_to_a_few_fp32_ulp_and_rounds_like_bf16():
+    x = _inputs(torch.float32)
+    y = kernels.gelu_tanh(x)
+    ref = _gelu64(x)
+    ulp = torch.finfo(torch.float32).eps * ref.abs().clamp_min(1.0)
+    assert ((y.double() - ref).abs() <= 4 * ulp).all()
+    xb = x.bfloat16()
+    # bf16 in, bf16 out: the fp32 result rounded to nearest even, exactly as a cast does
+    assert torch.equal(kernels.gelu_tanh(xb), kernels.gelu_tanh(xb.float()).bfloat16())
+    torch.testing.assert_close(kernels.gelu_tanh(xb), F.gelu(xb.float(), approximate="tanh").bfloat16(),
+                               atol=1e-6, rtol=2**-7)  # within one bf16 rounding step
+
+
+@needs_kernels
+def test_backward_is_the_derivative_of_gelu():
+    x = _inputs(torch.float32)
+    g = torch.randn_like(x)
+    x64 = x.double().requires_grad_()
+    (ref,) = torch.autograd.grad(_gelu64(x64), x64, g.double())
+    torch.testing.assert_close(torch.ops.mdd.gelu_tanh_backward(g, x).double(), ref, atol=1e-5, rtol=1e-5)
+    xr = x.clone().requires_grad_()
+    kernels.gelu_tanh(xr).backward(g)  # through the registered autograd formula
+    torch.testing.assert_close(xr.grad.double(), ref, atol=1e-5, rtol=1e-5)
+
+
+@needs_kernels
+def test_the_op_registration_passes_torch_opcheck():
+    for x in (torch.randn(3, 17), torch.randn(3, 17, requires_grad=True), torch.randn(4, 33).bfloat16(),
+              torch.randn(8, 6).t()):  # a non-contiguous input
+        torch.library.opcheck(torch.ops.mdd.gelu_tanh.default, (x,))
+
+
+@needs_kernels
+def test_compiled_training_graphs_use_the_kernel_and_inference_graphs_do_not():
+    seen = []
+
+    def capture(gm, example_inputs):
+        seen.append({str(node.target) for node in gm.graph.nodes if node.op == "call_function"})
+        return gm.forward
+
+    net = mlp(16)
+    x = torch.randn(5, 16)
+    compiled = torch.compile(net, backend=capture)
+    compiled(x).sum().backward()
+    assert any("mdd.gelu_tanh" in t for t in seen[-1])
+    with torch.no_grad():
+        compiled(x)
+    assert not any("mdd.gelu_tanh" in t for t in seen[-1])
+    torch.testing.assert_close(compiled(x), net(x), atol=1e-6, rtol=1e-5)
+
+
+@needs_kernels
+def test_a_compiled_training_step_with_the_kernel_matches_eager_in_bf16():
+    torch.manual_seed(0)
+    net = mlp(32)
+    x = torch.randn(64, 32)
+    fn = accel.Compiled(net, enabled=True, device="cpu")
+    with accel.autocast(torch.bfloat16, "cpu"):
+        out = fn(x)
+    out.float().square().mean().backward()
+    grads = [p.grad.clone() for p in net.parameters()]
+    net.zero_grad()
+    with accel.autocast(torch.bfloat16, "cpu"):
+        ref = net(x)
+    ref.float().square().mean().backward()
+    torch.testing.assert_close(out.float(), ref.float(), atol=0.02, rtol=0.02)
+    for g, p in zip(grads, net.parameters()):
+        torch.testing.assert_close(g, p.grad, atol=0.02, rtol=0.05)
