@@ -111,7 +111,7 @@ class Compiled:
                 # the first backward call, outside any patch around the forward): about 3% off a
                 # cpu-profile iteration (A/B in one process, 1 thread), none at the paper's, no slower to compile.
                 self.options = {"cpp_wrapper": True}
-            if kind == "cpu" and not inference:
+            if kind == "cpu":
                 kernels.prepare()  # before tracing: the build must not happen inside dynamo
             self.mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
             self._compile()

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from mdd import accel, kernels
-from mdd.models.layers import mlp
+from mdd.models.layers import TanhGELU, mlp
 
 needs_kernels = pytest.mark.skipif(not kernels.prepare(), reason="mdd.kernels is used only on x86 CPUs with AVX-512")
 
@@ -70,22 +70,57 @@ def test_the_op_registration_passes_torch_opcheck():
 
 
 @needs_kernels
-def test_compiled_training_graphs_use_the_kernel_and_inference_graphs_do_not():
+def test_the_in_place_kernel_overwrites_its_input_with_the_same_values():
+    x = _inputs(torch.bfloat16).view(1, -1)
+    expected = kernels.gelu_tanh(x)
+    y = x.clone()
+    kernels.gelu_tanh_(y)
+    assert torch.equal(y, expected)
+    strided = torch.randn(12, 40)[:, ::2]  # not contiguous: computed apart, written back
+    expected = kernels.gelu_tanh(strided)
+    kernels.gelu_tanh_(strided)
+    assert torch.equal(strided, expected)
+
+
+def _graph_targets(module: torch.nn.Module, x: torch.Tensor, train: bool) -> set[str]:
     seen = []
 
     def capture(gm, example_inputs):
         seen.append({str(node.target) for node in gm.graph.nodes if node.op == "call_function"})
         return gm.forward
 
-    net = mlp(16)
+    torch._dynamo.reset()
+    compiled = torch.compile(module, backend=capture)
+    if train:
+        compiled(x).sum().backward()
+    else:
+        with torch.no_grad():
+            torch.testing.assert_close(compiled(x), module(x), atol=1e-6, rtol=1e-5)
+    return seen[-1]
+
+
+@needs_kernels
+def test_compiled_graphs_use_the_kernel_in_training_and_in_place_in_inference():
     x = torch.randn(5, 16)
-    compiled = torch.compile(net, backend=capture)
-    compiled(x).sum().backward()
-    assert any("mdd.gelu_tanh" in t for t in seen[-1])
+    assert "mdd.gelu_tanh" in _graph_targets(mlp(16), x, train=True)
+    inference = _graph_targets(mlp(16), x, train=False)
+    assert "mdd.gelu_tanh_" in inference and "mdd.gelu_tanh" not in inference
+    # a GELU not allowed to overwrite its input keeps inductor's own code in inference graphs
+    assert not any("mdd" in t for t in _graph_targets(TanhGELU(), x, train=False))
+
+
+@needs_kernels
+def test_a_frozen_inference_graph_runs_the_in_place_kernel_like_eager():
+    torch.manual_seed(0)
+    net = mlp(32).eval()
+    x = torch.randn(3, 7, 32)
+    fn = accel.Compiled(net, enabled=True, device="cpu", inference=True, autotune=False)
     with torch.no_grad():
-        compiled(x)
-    assert not any("mdd.gelu_tanh" in t for t in seen[-1])
-    torch.testing.assert_close(compiled(x), net(x), atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(fn(x), net(x), atol=1e-5, rtol=1e-4)
+        with accel.autocast(torch.bfloat16, "cpu"):
+            out, ref = fn(x), net(x)
+    assert fn.is_compiled
+    torch.testing.assert_close(out.float(), ref.float(), atol=0.02, rtol=0.02)
 
 
 @needs_kernels

@@ -1,11 +1,11 @@
 """Hand-written CPU kernels that inductor's generated code cannot match, built once per machine.
 
-Today one: the tanh-approximated GELU, forward and backward (``gelu_tanh.cpp``). Inductor writes
+Today one: the tanh-approximated GELU, forward, backward and in place (``gelu_tanh.cpp``). Inductor writes
 it with a 1-ULP library exp and an IEEE divide per element; it is the widest elementwise op of
 every DiT and critic block, and on an AVX-512 CPU the kernel here computes it a few fp32 ULP from
-the exact value at well under inductor's cost. Compiled graphs call it as an opaque op, so it
-is used only where it wins (x86 with AVX-512) and only under torch.compile; eager code keeps
-``F.gelu``.
+the exact value at well under inductor's cost. Compiled graphs call it as an opaque op (inference
+graphs in place, on the matmul's output), so it is used only where it wins (x86 with AVX-512)
+and only under torch.compile; eager code keeps ``F.gelu``.
 
 The source is compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 10 s) and
 cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build it (no compiler) keeps
@@ -79,6 +79,10 @@ def _register_python_side() -> None:
     def _(x):
         return torch.empty_like(x, memory_format=torch.contiguous_format)
 
+    @torch.library.register_fake("mdd::gelu_tanh_")
+    def _(x):
+        return None
+
     @torch.library.register_fake("mdd::gelu_tanh_backward")
     def _(grad, x):
         return torch.empty_like(x, memory_format=torch.contiguous_format)
@@ -96,3 +100,8 @@ def _register_python_side() -> None:
 def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
     """GELU (tanh approximation) through the kernel; needs ``prepare()`` to have returned True."""
     return torch.ops.mdd.gelu_tanh(x)
+
+
+def gelu_tanh_(x: torch.Tensor) -> None:
+    """The same, overwriting ``x`` (contiguous); no autograd formula, for inference graphs."""
+    torch.ops.mdd.gelu_tanh_(x)

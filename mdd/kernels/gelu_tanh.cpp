@@ -195,6 +195,25 @@ at::Tensor gelu_tanh(const at::Tensor& input) {
   return y;
 }
 
+void gelu_tanh_(at::Tensor& self) {
+  check(self, "input");
+  if (!self.is_contiguous()) {
+    self.copy_(gelu_tanh(self));
+    return;
+  }
+  at::Tensor& x = self;
+  int64_t n = x.numel();
+  AT_DISPATCH_SWITCH(x.scalar_type(), "mdd::gelu_tanh_",
+      AT_DISPATCH_CASE(at::kFloat, [&] {
+        float* px = x.mutable_data_ptr<float>();
+        at::parallel_for(0, n, kGrain, [&](int64_t b, int64_t e) { forward_range(px + b, px + b, e - b); });
+      })
+      AT_DISPATCH_CASE(at::kBFloat16, [&] {
+        c10::BFloat16* px = x.mutable_data_ptr<c10::BFloat16>();
+        at::parallel_for(0, n, kGrain, [&](int64_t b, int64_t e) { forward_range(px + b, px + b, e - b); });
+      }));
+}
+
 at::Tensor gelu_tanh_backward(const at::Tensor& grad, const at::Tensor& input) {
   check(grad, "grad");
   check(input, "input");
@@ -223,10 +242,12 @@ at::Tensor gelu_tanh_backward(const at::Tensor& grad, const at::Tensor& input) {
 
 TORCH_LIBRARY(mdd, m) {
   m.def("gelu_tanh(Tensor x) -> Tensor");
+  m.def("gelu_tanh_(Tensor(a!) x) -> ()");
   m.def("gelu_tanh_backward(Tensor grad, Tensor x) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(mdd, CPU, m) {
   m.impl("gelu_tanh", &gelu_tanh);
+  m.impl("gelu_tanh_", &gelu_tanh_);
   m.impl("gelu_tanh_backward", &gelu_tanh_backward);
 }

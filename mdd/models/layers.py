@@ -105,20 +105,30 @@ class SelfAttention(nn.Module):
 class TanhGELU(nn.Module):
     """GELU, tanh approximation (DV's), the widest activation of every block.
 
-    Eager, it is ``F.gelu``. Compiled, it is x * sigmoid(2z), the same function
-    (0.5 (1 + tanh z) = sigmoid(2z)), for which inductor's CPU code is about twice as fast as
-    for its tanh; in training graphs on CPU it is mdd's own kernel where that was built
-    (mdd.kernels: AVX-512), forward and backward. Inference graphs keep inductor's code, which
-    overwrites the matmul's output in place: the kernel's fresh output buffer measured 6-9%
-    slower per MCSS decision. (Left as F.gelu, inductor fuses it into oneDNN's matmul as a tanh
-    post-op, which measured slower still.)"""
+    Eager, it is ``F.gelu``. Compiled on an AVX-512 CPU it is mdd's own kernel (mdd.kernels),
+    forward and backward; with ``inplace`` (like nn.ReLU's, a permission to overwrite the input,
+    which the block's matmul output allows) inference graphs run it in place, where its fresh
+    output buffer would cost more than its faster arithmetic saves. Elsewhere it is
+    x * sigmoid(2z), the same function (0.5 (1 + tanh z) = sigmoid(2z)), for which inductor's
+    CPU code is about twice as fast as for its tanh. (Left as F.gelu, inductor fuses it into
+    oneDNN's matmul as a tanh post-op, which measured slower still.)"""
+
+    def __init__(self, inplace: bool = False):
+        super().__init__()
+        self.inplace = inplace
+
+    def extra_repr(self) -> str:
+        return "inplace=True" if self.inplace else ""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not torch.compiler.is_compiling():
             return F.gelu(x, approximate="tanh")
-        if (kernels.loaded() and torch.is_grad_enabled() and x.device.type == "cpu"
-                and x.dtype in (torch.float32, torch.bfloat16)):
-            return kernels.gelu_tanh(x)
+        if kernels.loaded() and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16):
+            if torch.is_grad_enabled():
+                return kernels.gelu_tanh(x)
+            if self.inplace:
+                kernels.gelu_tanh_(x)
+                return x
         return x * torch.sigmoid(_GELU_2C * (x + 0.044715 * x * x * x))
 
 
@@ -126,7 +136,7 @@ _GELU_2C = 2 * math.sqrt(2 / math.pi)
 
 
 def mlp(d_model: int, ratio: int = 4) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(d_model, ratio * d_model), TanhGELU(), nn.Linear(ratio * d_model, d_model))
+    return nn.Sequential(nn.Linear(d_model, ratio * d_model), TanhGELU(inplace=True), nn.Linear(ratio * d_model, d_model))
 
 
 def plain_norm(d_model: int) -> nn.LayerNorm:
