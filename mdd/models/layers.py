@@ -95,8 +95,11 @@ class SelfAttention(nn.Module):
         # Plans are short (H <= 40 tokens): explicit attention is a few small batched matmuls, and
         # in bf16 on CPU it runs several times faster than PyTorch's flash kernel (whose backward
         # dominated a training step). The scale is a buffer, not a Python float, so that inductor's
-        # pattern matcher does not rewrite this back into that kernel.
-        scores = (q @ k.transpose(-2, -1)) * self.scale
+        # pattern matcher does not rewrite this back into that kernel. It scales the queries
+        # (exactly, in any precision, when the head width is a power of 4), not the scores: with
+        # scaled scores inductor writes its softmax with a sign and finiteness check per row,
+        # 4-6% of a compiled MCSS decision.
+        scores = (q * self.scale) @ k.transpose(-2, -1)
         scores = (scores - scores.amax(dim=-1, keepdim=True)).exp()
         out = (scores / scores.sum(dim=-1, keepdim=True)) @ v
         return self.proj(out.transpose(1, 2).reshape(b, -1, d))
