@@ -7,7 +7,6 @@ runs the matmuls (and attention) in bf16 and keeps norms and reductions in fp32.
 from __future__ import annotations
 
 import contextlib
-import functools
 import logging
 import os
 from typing import Callable
@@ -22,18 +21,9 @@ from mdd.errors import ConfigError
 log = logging.getLogger(__name__)
 
 
-@functools.lru_cache(maxsize=1)
 def cpu_has_bf16_units() -> bool:
-    """AMX-bf16 or AVX-512-bf16: where bf16 matmuls beat fp32 by 2-5x (Linux /proc/cpuinfo flags)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"amx_bf16", "avx512_bf16"})
-    except OSError:
-        pass
-    return False
+    """AMX-bf16 or AVX-512-bf16: where bf16 matmuls beat fp32 by 2-5x."""
+    return bool(kernels.cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
 def compute_dtype(precision: str, device: str | torch.device) -> torch.dtype | None:

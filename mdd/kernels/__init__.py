@@ -28,20 +28,22 @@ _SOURCE = Path(__file__).with_name("gelu_tanh.cpp")
 _loaded = False  # read by TanhGELU's forward while dynamo traces it: a plain global, guarded as a constant
 
 
-def _cpu_flags() -> set[str]:
+@functools.lru_cache(maxsize=1)
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
+                    return frozenset(line.split(":", 1)[1].split())
     except OSError:
         pass
-    return set()
+    return frozenset()
 
 
 def worthwhile() -> bool:
     """The kernels beat inductor's code only with AVX-512 (the scalar fallback is for correctness)."""
-    return platform.machine() in ("x86_64", "AMD64") and {"avx512f", "avx512bw", "avx512dq"} <= _cpu_flags()
+    return platform.machine() in ("x86_64", "AMD64") and {"avx512f", "avx512bw", "avx512dq"} <= cpu_flags()
 
 
 @functools.lru_cache(maxsize=1)
@@ -103,5 +105,5 @@ def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
 
 
 def gelu_tanh_(x: torch.Tensor) -> None:
-    """The same, overwriting ``x`` (contiguous); no autograd formula, for inference graphs."""
+    """The same, overwriting ``x``; no autograd formula, for inference graphs."""
     torch.ops.mdd.gelu_tanh_(x)

@@ -1,10 +1,10 @@
-// GELU, tanh approximation, forward and backward, for contiguous float32 and bfloat16 CPU tensors.
+// GELU, tanh approximation, forward (also in place) and backward, for float32 and bfloat16 CPU tensors.
 //
 // gelu(x) = x * sigmoid(u), u = 2 c (x + a x^3), c = sqrt(2/pi), a = 0.044715: the same function
 // as 0.5 x (1 + tanh(c (x + a x^3))). Compared with what inductor generates for it (a 1-ULP
-// library exp and an IEEE divide per element), the AVX-512 path below uses a degree-7 exp after
-// Cody-Waite reduction and a Newton-refined reciprocal: a few fp32 ULP from the exact value,
-// far below bfloat16's rounding, at about a third of the cost. Any other CPU gets the scalar loop.
+// library exp and an IEEE divide per element), the AVX-512 path below uses a degree-6 exp after
+// Cody-Waite reduction and a Newton-refined reciprocal: within 4 fp32 ULP of the exact value,
+// far below bfloat16's rounding, at roughly 0.55-0.7 of the time. Any other CPU gets the scalar loop.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -13,7 +13,6 @@
 
 #include <cmath>
 #include <cstdint>
-#include <cstring>
 
 #if defined(__x86_64__) || defined(_M_X64)
 #include <immintrin.h>
@@ -176,10 +175,8 @@ void check(const at::Tensor& t, const char* name) {
               "mdd::gelu_tanh: ", name, " must be float32 or bfloat16, got ", t.scalar_type());
 }
 
-at::Tensor gelu_tanh(const at::Tensor& input) {
-  check(input, "input");
-  at::Tensor x = input.contiguous();
-  at::Tensor y = at::empty_like(x);
+// y = gelu(x) for contiguous x and y of one dtype; y may be x.
+void forward_into(const at::Tensor& x, at::Tensor& y) {
   int64_t n = x.numel();
   AT_DISPATCH_SWITCH(x.scalar_type(), "mdd::gelu_tanh",
       AT_DISPATCH_CASE(at::kFloat, [&] {
@@ -192,26 +189,23 @@ at::Tensor gelu_tanh(const at::Tensor& input) {
         c10::BFloat16* py = y.mutable_data_ptr<c10::BFloat16>();
         at::parallel_for(0, n, kGrain, [&](int64_t b, int64_t e) { forward_range(px + b, py + b, e - b); });
       }));
+}
+
+at::Tensor gelu_tanh(const at::Tensor& input) {
+  check(input, "input");
+  at::Tensor x = input.contiguous();
+  at::Tensor y = at::empty_like(x);
+  forward_into(x, y);
   return y;
 }
 
 void gelu_tanh_(at::Tensor& self) {
   check(self, "input");
-  if (!self.is_contiguous()) {
+  if (self.is_contiguous()) {
+    forward_into(self, self);
+  } else {
     self.copy_(gelu_tanh(self));
-    return;
   }
-  at::Tensor& x = self;
-  int64_t n = x.numel();
-  AT_DISPATCH_SWITCH(x.scalar_type(), "mdd::gelu_tanh_",
-      AT_DISPATCH_CASE(at::kFloat, [&] {
-        float* px = x.mutable_data_ptr<float>();
-        at::parallel_for(0, n, kGrain, [&](int64_t b, int64_t e) { forward_range(px + b, px + b, e - b); });
-      })
-      AT_DISPATCH_CASE(at::kBFloat16, [&] {
-        c10::BFloat16* px = x.mutable_data_ptr<c10::BFloat16>();
-        at::parallel_for(0, n, kGrain, [&](int64_t b, int64_t e) { forward_range(px + b, px + b, e - b); });
-      }));
 }
 
 at::Tensor gelu_tanh_backward(const at::Tensor& grad, const at::Tensor& input) {

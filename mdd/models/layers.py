@@ -139,7 +139,8 @@ _GELU_2C = 2 * math.sqrt(2 / math.pi)
 
 
 def mlp(d_model: int, ratio: int = 4) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(d_model, ratio * d_model), TanhGELU(inplace=True), nn.Linear(ratio * d_model, d_model))
+    return nn.Sequential(nn.Linear(d_model, ratio * d_model), TanhGELU(inplace=True),
+                         nn.Linear(ratio * d_model, d_model))
 
 
 def plain_norm(d_model: int) -> nn.LayerNorm:
