@@ -140,3 +140,17 @@ def test_a_compiled_training_step_with_the_kernel_matches_eager_in_bf16():
     torch.testing.assert_close(out.float(), ref.float(), atol=0.02, rtol=0.02)
     for g, p in zip(grads, net.parameters()):
         torch.testing.assert_close(g, p.grad, atol=0.02, rtol=0.05)
+
+
+@needs_kernels
+def test_the_kernels_flush_denormals_to_zero():
+    # GELU's tails underflow (x < -9.2 puts sigmoid below 1.2e-38); the kernels flush those values
+    # to 0 rather than compute with denormals, whose microcode assists made wide inputs 10-20x slower.
+    x = torch.linspace(-12.0, 12.0, 4801)
+    tiny = torch.finfo(torch.float32).tiny
+    for out in (kernels.gelu_tanh(x), torch.ops.mdd.gelu_tanh_backward(torch.full_like(x, 1e-3), x),
+                kernels.gelu_tanh(x.bfloat16()).float()):
+        assert not ((out != 0) & (out.abs() < tiny)).any()
+    ref = _gelu64(x)
+    assert ((kernels.gelu_tanh(x).double() - ref).abs() <= 4 * torch.finfo(torch.float32).eps * ref.abs().clamp_min(1.0)).all()
+    assert (torch.tensor([1e-39]) * 1.0).item() != 0  # the caller's floating-point mode is restored

@@ -143,8 +143,29 @@ Isa isa() {
 }
 #endif
 
+#ifdef MDD_X86
+// Flush-to-zero and denormals-are-zero on this thread while a range runs. GELU's tails make
+// denormals (exp underflows for large x; 1 / (1 + e^88) and the products after it for very
+// negative x), and each vector holding one takes a microcode assist: a trained network's wide
+// pre-activations (std 6-16) ran 10-20x slower. Flushed, those values are 0 instead of below
+// 1.2e-38 (bf16 keeps fp32's exponent range, so they would have been stored as they were).
+class FlushDenormals {
+ public:
+  FlushDenormals() : saved_(_mm_getcsr()) { _mm_setcsr(saved_ | 0x8040u); }
+  ~FlushDenormals() { _mm_setcsr(saved_); }
+  FlushDenormals(const FlushDenormals&) = delete;
+  FlushDenormals& operator=(const FlushDenormals&) = delete;
+
+ private:
+  unsigned saved_;
+};
+#else
+struct FlushDenormals {};
+#endif
+
 template <typename T>
 void forward_range(const T* x, T* y, int64_t n) {
+  FlushDenormals ftz;
   int64_t i = 0;
 #ifdef MDD_X86
   switch (isa()) {
@@ -158,6 +179,7 @@ void forward_range(const T* x, T* y, int64_t n) {
 
 template <typename T>
 void backward_range(const T* g, const T* x, T* out, int64_t n) {
+  FlushDenormals ftz;
   int64_t i = 0;
 #ifdef MDD_X86
   switch (isa()) {
