@@ -140,3 +140,20 @@ def test_a_backward_graph_that_fails_to_build_falls_back_to_eager(umaze_dataset_
     assert {k: v.item() for k, v in out.items()} == {k: v.item() for k, v in expected.items()}
     for p, q in zip(trainer.agent.planner.parameters(), reference.agent.planner.parameters()):
         torch.testing.assert_close(p, q, atol=0, rtol=0)
+
+
+def test_inference_graphs_freeze_their_weights(monkeypatch):
+    # torch.compile's own ``options`` would not do: dynamo reads ``freezing`` while it traces,
+    # before those apply, so the graphs would keep their weights as inputs (and cast them each call)
+    import torch._inductor.config as inductor_config
+    import torch._inductor.freezing as freezing
+
+    frozen = []
+    freeze = freezing.freeze
+    monkeypatch.setattr(freezing, "freeze", lambda *a, **k: (frozen.append(1), freeze(*a, **k))[1])
+    model = _tiny_planner().eval()
+    fn = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False)
+    x, t = torch.randn(4, 6, 3), torch.rand(4)
+    with torch.no_grad():
+        torch.testing.assert_close(fn(x, t), model(x, t), atol=1e-5, rtol=1e-4)
+    assert frozen == [1] and not inductor_config.freezing  # patched for the call only
