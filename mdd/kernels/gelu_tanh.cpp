@@ -146,9 +146,9 @@ Isa isa() {
 #ifdef MDD_X86
 // Flush-to-zero and denormals-are-zero on this thread while a range runs. GELU's tails make
 // denormals (exp underflows for large x; 1 / (1 + e^88) and the products after it for very
-// negative x), and each vector holding one takes a microcode assist: a trained network's wide
-// pre-activations (std 6-16) ran 10-20x slower. Flushed, those values are 0 instead of below
-// 1.2e-38 (bf16 keeps fp32's exponent range, so they would have been stored as they were).
+// negative x), and each vector holding one takes a microcode assist: inputs of standard
+// deviation 6-16 ran 10-20x slower. Flushed, those values are 0 instead of below 1.2e-38
+// (bf16 keeps fp32's exponent range, so they would have been stored as they were).
 class FlushDenormals {
  public:
   FlushDenormals() : saved_(_mm_getcsr()) { _mm_setcsr(saved_ | 0x8040u); }
