@@ -15,6 +15,11 @@ def _gelu64(x: torch.Tensor) -> torch.Tensor:
     return F.gelu(x.double(), approximate="tanh")
 
 
+def _assert_within_4_fp32_ulp(y: torch.Tensor, ref: torch.Tensor) -> None:
+    ulp = torch.finfo(torch.float32).eps * ref.abs().clamp_min(1.0)
+    assert ((y.double() - ref).abs() <= 4 * ulp).all()
+
+
 def _inputs(dtype: torch.dtype) -> torch.Tensor:
     torch.manual_seed(0)
     x = 4 * torch.randn(10_007)  # not a multiple of 16: the scalar tail runs too
@@ -40,9 +45,7 @@ def test_a_machine_that_cannot_build_the_kernels_keeps_inductors_code(monkeypatc
 def test_forward_is_gelu_to_a_few_fp32_ulp_and_rounds_like_bf16():
     x = _inputs(torch.float32)
     y = kernels.gelu_tanh(x)
-    ref = _gelu64(x)
-    ulp = torch.finfo(torch.float32).eps * ref.abs().clamp_min(1.0)
-    assert ((y.double() - ref).abs() <= 4 * ulp).all()
+    _assert_within_4_fp32_ulp(y, _gelu64(x))
     xb = x.bfloat16()
     # bf16 in, bf16 out: the fp32 result rounded to nearest even, exactly as a cast does
     assert torch.equal(kernels.gelu_tanh(xb), kernels.gelu_tanh(xb.float()).bfloat16())
@@ -151,6 +154,5 @@ def test_the_kernels_flush_denormals_to_zero():
     for out in (kernels.gelu_tanh(x), torch.ops.mdd.gelu_tanh_backward(torch.full_like(x, 1e-3), x),
                 kernels.gelu_tanh(x.bfloat16()).float()):
         assert not ((out != 0) & (out.abs() < tiny)).any()
-    ref = _gelu64(x)
-    assert ((kernels.gelu_tanh(x).double() - ref).abs() <= 4 * torch.finfo(torch.float32).eps * ref.abs().clamp_min(1.0)).all()
+    _assert_within_4_fp32_ulp(kernels.gelu_tanh(x), _gelu64(x))
     assert (torch.tensor([1e-39]) * 1.0).item() != 0  # the caller's floating-point mode is restored

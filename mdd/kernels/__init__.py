@@ -3,7 +3,8 @@
 Today one: the tanh-approximated GELU, forward, backward and in place (``gelu_tanh.cpp``). Inductor writes
 it with a 1-ULP library exp and an IEEE divide per element; it is the widest elementwise op of
 every DiT and critic block, and on an AVX-512 CPU the kernel here computes it a few fp32 ULP from
-the exact value at well under inductor's cost. Compiled graphs call it as an opaque op (inference
+the exact value at well under inductor's cost (flushing its denormal tails to zero, which
+would otherwise cost a microcode assist per vector). Compiled graphs call it as an opaque op (inference
 graphs in place, on the matmul's output), so it is used only where it wins (x86 with AVX-512)
 and only under torch.compile; eager code keeps ``F.gelu``.
 
