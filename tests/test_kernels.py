@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from mdd import accel, kernels
-from mdd.models.layers import TanhGELU, mlp
+from mdd.models.layers import SelfAttention, TanhGELU, mlp
 
 needs_kernels = pytest.mark.skipif(not kernels.prepare(), reason="mdd.kernels is used only on x86 CPUs with AVX-512")
 
@@ -156,3 +156,47 @@ def test_the_kernels_flush_denormals_to_zero():
         assert not ((out != 0) & (out.abs() < tiny)).any()
     _assert_within_4_fp32_ulp(kernels.gelu_tanh(x), _gelu64(x))
     assert (torch.tensor([1e-39]) * 1.0).item() != 0  # the caller's floating-point mode is restored
+
+
+def _attention_reference(qkv: torch.Tensor, heads: int) -> torch.Tensor:
+    b, n, width = qkv.shape
+    q, k, v = qkv.double().view(b, n, 3, heads, width // 3 // heads).permute(2, 0, 3, 1, 4)
+    return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, width // 3)
+
+
+# (plans, tokens, d_model, heads). Which path each takes on an AVX-512 CPU: 32 and 64 tokens at head
+# widths 32-128 in bf16 go to AMX where the CPU has it; up to 64 tokens at head widths 16-128 to the
+# vector code; 70 tokens or a head width of 48 to the scalar loop.
+_ATTENTION_SHAPES = [(3, 32, 256, 4), (2, 64, 128, 2), (2, 32, 32, 2), (2, 17, 128, 2), (2, 40, 64, 1),
+                     (2, 33, 256, 2), (3, 1, 64, 1), (2, 70, 128, 2), (2, 5, 96, 2)]
+
+
+@needs_kernels
+@pytest.mark.parametrize("shape", _ATTENTION_SHAPES, ids=lambda s: "x".join(map(str, s)))
+def test_attention_is_softmax_attention_per_plan_and_head(shape):
+    b, n, d, heads = shape
+    torch.manual_seed(0)
+    qkv = torch.randn(b, n, 3 * d) * 1.5
+    out = kernels.attention(qkv, heads)
+    assert out.shape == (b, n, d) and out.dtype == torch.float32
+    torch.testing.assert_close(out.double(), _attention_reference(qkv, heads), atol=1e-5, rtol=1e-5)
+    # bf16: fp32 inside, the softmax numerators rounded to bf16 for the second product, the output once
+    qkv16 = qkv.bfloat16()
+    out16 = kernels.attention(qkv16, heads)
+    assert out16.dtype == torch.bfloat16
+    torch.testing.assert_close(out16.double(), _attention_reference(qkv16, heads), atol=1e-2, rtol=8e-3)
+
+
+@needs_kernels
+def test_the_attention_op_passes_torch_opcheck():
+    for qkv in (torch.randn(2, 32, 192), torch.randn(3, 7, 96).bfloat16(), torch.randn(2, 96, 5).transpose(1, 2)):
+        torch.library.opcheck(torch.ops.mdd.attention.default, (qkv, 2 if qkv.shape[-1] == 192 else 1))
+
+
+@needs_kernels
+def test_compiled_inference_graphs_use_the_attention_kernel_and_training_graphs_do_not():
+    torch.manual_seed(0)
+    attn = SelfAttention(64, 2)
+    x = torch.randn(3, 9, 64)
+    assert "mdd.attention" in _graph_targets(attn, x, train=False)
+    assert "mdd.attention" not in _graph_targets(attn, x, train=True)  # no autograd formula: autograd's path

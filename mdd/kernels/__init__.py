@@ -1,15 +1,21 @@
 """Hand-written CPU kernels that inductor's generated code cannot match, built once per machine.
 
-Today one: the tanh-approximated GELU, forward, backward and in place (``gelu_tanh.cpp``). Inductor writes
-it with a 1-ULP library exp and an IEEE divide per element; it is the widest elementwise op of
-every DiT and critic block, and on an AVX-512 CPU the kernel here computes it a few fp32 ULP from
-the exact value at well under inductor's cost (flushing its denormal tails to zero, which
-would otherwise cost a microcode assist per vector). Compiled graphs call it as an opaque op (inference
-graphs in place, on the matmul's output), so it is used only where it wins (x86 with AVX-512)
-and only under torch.compile; eager code keeps ``F.gelu``.
+- The tanh-approximated GELU, forward, backward and in place (``gelu_tanh.cpp``). Inductor writes
+  it with a 1-ULP library exp and an IEEE divide per element; it is the widest elementwise op of
+  every DiT and critic block, and on an AVX-512 CPU the kernel here computes it a few fp32 ULP from
+  the exact value at well under inductor's cost (flushing its denormal tails to zero, which would
+  otherwise cost a microcode assist per vector). Training graphs call it forward and backward,
+  inference graphs in place on the matmul's output.
+- Self-attention of short plans, for inference graphs (``attention.cpp``): one task per plan and
+  head, held in cache, from the fused QKV projection's output to the output projection's input,
+  on AMX tiles where the CPU has them. Inductor runs the same as transposes, two batched matmuls
+  and a softmax, each a pass over memory.
+
+Both are opaque ops to torch.compile, used only where they win (x86 with AVX-512) and only under
+torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vector math).
 
 The source is compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 10 s) and
-cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build it (no compiler) keeps
+cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build them (no compiler) keeps
 inductor's own code, with one warning; ``MDD_NO_KERNELS=1`` turns the kernels off.
 """
 
@@ -25,7 +31,7 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).with_name("gelu_tanh.cpp")
+_SOURCES = [Path(__file__).with_name(name) for name in ("gelu_tanh.cpp", "attention.cpp")]
 _loaded = False  # read by TanhGELU's forward while dynamo traces it: a plain global, guarded as a constant
 
 
@@ -70,8 +76,8 @@ def loaded() -> bool:
 def _build() -> None:
     from torch.utils.cpp_extension import load
 
-    if not hasattr(torch.ops.mdd, "gelu_tanh"):
-        load(name="mdd_kernels", sources=[str(_SOURCE)], extra_cflags=["-O3", "-fopenmp"],
+    if not hasattr(torch.ops.mdd, "attention"):
+        load(name="mdd_kernels", sources=[str(p) for p in _SOURCES], extra_cflags=["-O3", "-fopenmp"],
              extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
     _register_python_side()
 
@@ -99,6 +105,11 @@ def _register_python_side() -> None:
 
     torch.library.register_autograd("mdd::gelu_tanh", backward, setup_context=setup_context)
 
+    @torch.library.register_fake("mdd::attention")
+    def _(qkv, heads):
+        b, n, width = qkv.shape
+        return qkv.new_empty((b, n, width // 3))
+
 
 def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
     """GELU (tanh approximation) through the kernel; needs ``prepare()`` to have returned True."""
@@ -108,3 +119,9 @@ def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
 def gelu_tanh_(x: torch.Tensor) -> None:
     """The same, overwriting ``x``; no autograd formula, for inference graphs."""
     torch.ops.mdd.gelu_tanh_(x)
+
+
+def attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
+    """softmax(q k^T / sqrt(dh)) v per plan and head, from the fused projection's (B, n, 3d) output
+    to (B, n, d), heads side by side; no autograd formula, for inference graphs."""
+    return torch.ops.mdd.attention(qkv, heads)

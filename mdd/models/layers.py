@@ -86,6 +86,8 @@ class SelfAttention(nn.Module):
         query rows."""
         b, n, d = x.shape
         h, dh = self.heads, d // self.heads
+        if queries is None and _inference_kernel(x):
+            return self.proj(kernels.attention(self.qkv(x), h))
         if queries is None:
             q, k, v = self.qkv(x).view(b, n, 3, h, dh).permute(2, 0, 3, 1, 4)
         else:  # the fused projection's rows are [W_q; W_k; W_v]: project queries and keys/values apart
@@ -103,6 +105,14 @@ class SelfAttention(nn.Module):
         scores = (scores - scores.amax(dim=-1, keepdim=True)).exp()
         out = (scores / scores.sum(dim=-1, keepdim=True)) @ v
         return self.proj(out.transpose(1, 2).reshape(b, -1, d))
+
+
+def _inference_kernel(x: torch.Tensor) -> bool:
+    """Whether a compiled inference graph runs mdd's attention kernel (mdd.kernels): one task per
+    plan and head held in cache, instead of inductor's transposes, two batched matmuls and a
+    softmax, each a pass over memory. Training keeps the code below, which autograd differentiates."""
+    return (torch.compiler.is_compiling() and not torch.is_grad_enabled() and kernels.loaded()
+            and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16))
 
 
 class TanhGELU(nn.Module):

@@ -1,0 +1,432 @@
+// Self-attention of short plans, for inference: softmax(q k^T / sqrt(dh)) v for every plan and head,
+// read straight from the fused QKV projection's output (B, n, 3d) and written as (B, n, d), the
+// layout the output projection reads.
+//
+// A plan has at most a few dozen tokens, so one head of one plan is a 32 x 32 problem: inductor
+// runs it as a transpose kernel, two batched matmuls of 32 x 32 x 64 per head and a softmax kernel
+// between them, each a pass over memory. Here each (plan, head) is one task held in L1: the keys
+// transposed and the values widened to fp32 once, then per query a row of scores (FMAs over the
+// head's channels, one vector per 16 keys), its softmax with simd.h's exp, and the weighted sum of
+// the values. Scores, softmax and sums stay in fp32 (inductor's path rounds the scores and the
+// probabilities to bf16); the output is rounded once.
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <c10/util/BFloat16.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#if defined(__x86_64__) && defined(__linux__)
+#include <cpuid.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+#define MDD_LINUX_X86 1
+#endif
+
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <type_traits>
+#include <vector>
+
+#include "simd.h"
+
+namespace {
+
+using namespace mdd_simd;
+
+struct Shape {
+  int64_t n, d, dh;  // tokens, model width, head width
+  float scale;
+};
+
+// Any token count and head width, any CPU.
+template <typename T>
+void head_scalar(const T* qkv, T* out, const Shape& sh, int64_t h, float* s) {
+  const int64_t row = 3 * sh.d;
+  for (int64_t i = 0; i < sh.n; ++i) {
+    const T* q = qkv + i * row + h * sh.dh;
+    float m = -std::numeric_limits<float>::infinity();
+    for (int64_t j = 0; j < sh.n; ++j) {
+      const T* k = qkv + j * row + sh.d + h * sh.dh;
+      float acc = 0.0f;
+      for (int64_t c = 0; c < sh.dh; ++c) acc += static_cast<float>(q[c]) * static_cast<float>(k[c]);
+      s[j] = acc * sh.scale;
+      m = std::max(m, s[j]);
+    }
+    float sum = 0.0f;
+    for (int64_t j = 0; j < sh.n; ++j) sum += (s[j] = std::exp(s[j] - m));
+    for (int64_t c = 0; c < sh.dh; ++c) {
+      float acc = 0.0f;
+      for (int64_t j = 0; j < sh.n; ++j) acc += s[j] * static_cast<float>(qkv[j * row + 2 * sh.d + h * sh.dh + c]);
+      out[i * sh.d + h * sh.dh + c] = static_cast<T>(acc / sum);
+    }
+  }
+}
+
+#ifdef MDD_X86
+// One (plan, head) with NV vectors of 16 keys (n <= 16 NV) and DV vectors of 16 channels (dh = 16 DV),
+// R query rows at a time, so that R x NV score and R x DV output accumulators hide the FMA latency.
+// Scratch: kt (dh x 16 NV: the keys transposed, zero-padded), vf (n x dh: the values in fp32), and
+// p (R rows of kW: the scaled queries, then the rows' softmax numerators).
+#define MDD_HEAD(TARGET, UNIT, SUFFIX)                                                                          \
+  template <int NV, int DV, int R, typename T>                                                                  \
+  TARGET void rows_##SUFFIX(const T* qkv, T* out, const Shape& sh, int64_t h, int64_t i0, const float* kt,       \
+                            const float* vf, float* p) {                                                        \
+    constexpr int64_t kNP = 16 * NV, kDh = 16 * DV, kW = kNP > kDh ? kNP : kDh;                                 \
+    const int64_t row = 3 * sh.d;                                                                               \
+    const __mmask16 tail = sh.n % 16 == 0 ? __mmask16(0xFFFF) : __mmask16((1u << (sh.n % 16)) - 1);             \
+    for (int r = 0; r < R; ++r)                                                                                 \
+      for (int u = 0; u < DV; ++u)                                                                              \
+        _mm512_storeu_ps(p + r * kW + 16 * u,                                                                   \
+                         _mm512_mul_ps(load(qkv + (i0 + r) * row + h * kDh + 16 * u), _mm512_set1_ps(sh.scale))); \
+    __m512 s[R][NV];                                                                                            \
+    for (int r = 0; r < R; ++r)                                                                                 \
+      for (int w = 0; w < NV; ++w) s[r][w] = _mm512_setzero_ps();                                               \
+    for (int64_t c = 0; c < kDh; ++c) {                                                                         \
+      __m512 k[NV];                                                                                             \
+      for (int w = 0; w < NV; ++w) k[w] = _mm512_loadu_ps(kt + c * kNP + 16 * w);                               \
+      for (int r = 0; r < R; ++r) {                                                                             \
+        const __m512 qc = _mm512_set1_ps(p[r * kW + c]);                                                        \
+        for (int w = 0; w < NV; ++w) s[r][w] = _mm512_fmadd_ps(qc, k[w], s[r][w]);                              \
+      }                                                                                                         \
+    }                                                                                                           \
+    __m512 inv[R];                                                                                              \
+    for (int r = 0; r < R; ++r) {                                                                               \
+      __m512 top = _mm512_mask_mov_ps(_mm512_set1_ps(-std::numeric_limits<float>::infinity()), tail, s[r][NV - 1]); \
+      for (int w = 0; w + 1 < NV; ++w) top = _mm512_max_ps(top, s[r][w]);                                       \
+      const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(top));                                              \
+      __m512 sum = _mm512_setzero_ps();                                                                         \
+      for (int w = 0; w < NV; ++w) {                                                                            \
+        __m512 e = exp_neg_avx512(_mm512_sub_ps(m, w + 1 < NV ? s[r][w] : _mm512_mask_mov_ps(m, tail, s[r][w]))); \
+        if (w + 1 == NV) e = _mm512_maskz_mov_ps(tail, e);                                                      \
+        sum = _mm512_add_ps(sum, e);                                                                            \
+        _mm512_storeu_ps(p + r * kW + 16 * w, e);                                                               \
+      }                                                                                                         \
+      inv[r] = _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));                                                \
+    }                                                                                                           \
+    __m512 acc[R][DV];                                                                                          \
+    for (int r = 0; r < R; ++r)                                                                                 \
+      for (int u = 0; u < DV; ++u) acc[r][u] = _mm512_setzero_ps();                                             \
+    for (int64_t j = 0; j < sh.n; ++j) {                                                                        \
+      __m512 v[DV];                                                                                             \
+      for (int u = 0; u < DV; ++u) v[u] = _mm512_loadu_ps(vf + j * kDh + 16 * u);                               \
+      for (int r = 0; r < R; ++r) {                                                                             \
+        const __m512 pj = _mm512_set1_ps(p[r * kW + j]);                                                        \
+        for (int u = 0; u < DV; ++u) acc[r][u] = _mm512_fmadd_ps(pj, v[u], acc[r][u]);                          \
+      }                                                                                                         \
+    }                                                                                                           \
+    for (int r = 0; r < R; ++r)                                                                                 \
+      for (int u = 0; u < DV; ++u)                                                                              \
+        store<UNIT>(out + (i0 + r) * sh.d + h * kDh + 16 * u, _mm512_mul_ps(acc[r][u], inv[r]));                \
+  }                                                                                                             \
+  template <int NV, int DV, typename T>                                                                         \
+  TARGET void head_##SUFFIX(const T* qkv, T* out, const Shape& sh, int64_t h, float* kt, float* vf, float* p) {   \
+    constexpr int64_t kNP = 16 * NV, kDh = 16 * DV;                                                             \
+    constexpr int kRows = DV >= 8 ? 2 : 4;                                                                      \
+    const int64_t n = sh.n, row = 3 * sh.d;                                                                     \
+    alignas(64) float lane[16];                                                                                 \
+    for (int64_t c = 0; c < kDh; ++c)                                                                           \
+      for (int64_t j = n; j < kNP; ++j) kt[c * kNP + j] = 0.0f;                                                 \
+    for (int64_t j = 0; j < n; ++j) {                                                                           \
+      const T* k = qkv + j * row + sh.d + h * kDh;                                                              \
+      const T* v = qkv + j * row + 2 * sh.d + h * kDh;                                                          \
+      for (int u = 0; u < DV; ++u) {                                                                            \
+        _mm512_store_ps(lane, load(k + 16 * u));                                                                \
+        for (int l = 0; l < 16; ++l) kt[(16 * u + l) * kNP + j] = lane[l];                                     \
+        _mm512_storeu_ps(vf + j * kDh + 16 * u, load(v + 16 * u));                                             \
+      }                                                                                                         \
+    }                                                                                                           \
+    int64_t i = 0;                                                                                              \
+    for (; i + kRows <= n; i += kRows) rows_##SUFFIX<NV, DV, kRows>(qkv, out, sh, h, i, kt, vf, p);             \
+    for (; i < n; ++i) rows_##SUFFIX<NV, DV, 1>(qkv, out, sh, h, i, kt, vf, p);                                 \
+  }
+MDD_HEAD(MDD_AVX512, false, avx512)
+MDD_HEAD(MDD_AVX512_BF16, true, avx512bf16)
+#undef MDD_HEAD
+
+// bfloat16 inputs on CPUs with AVX512-BF16: the same task with pairwise bf16 dot products
+// (vdpbf16ps, fp32 accumulation), half the multiply-adds of the fp32 path. Both products pair up
+// along their reduction: q k^T over channel pairs, against the keys' channel pairs transposed
+// (kp: dh/2 x 16 NV dwords, gathered); p v over key pairs, against the values' rows interleaved
+// two by two (vp: ceil(n/2) x dh dwords). The softmax numerators are rounded to bf16 for the
+// second product (pb), as inductor's path rounds the probabilities; the scale and the 1/sum stay fp32.
+inline int32_t dword(const c10::BFloat16* p) {
+  int32_t v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+
+template <int NV, int DV, int R>
+MDD_AVX512_BF16 void rows_dp(const c10::BFloat16* qkv, c10::BFloat16* out, const Shape& sh, int64_t h, int64_t i0,
+                             const int32_t* kp, const int32_t* vp, c10::BFloat16* pb) {
+  constexpr int64_t kNP = 16 * NV, kDh = 16 * DV;
+  const int64_t row = 3 * sh.d;
+  const __mmask16 tail = sh.n % 16 == 0 ? __mmask16(0xFFFF) : __mmask16((1u << (sh.n % 16)) - 1);
+  __m512 s[R][NV];
+  for (int r = 0; r < R; ++r)
+    for (int w = 0; w < NV; ++w) s[r][w] = _mm512_setzero_ps();
+  for (int64_t c2 = 0; c2 < kDh / 2; ++c2) {
+    __m512bh k[NV];
+    for (int w = 0; w < NV; ++w) k[w] = (__m512bh)_mm512_loadu_si512(kp + c2 * kNP + 16 * w);
+    for (int r = 0; r < R; ++r) {
+      const __m512bh q = (__m512bh)_mm512_set1_epi32(dword(qkv + (i0 + r) * row + h * kDh + 2 * c2));
+      for (int w = 0; w < NV; ++w) s[r][w] = _mm512_dpbf16_ps(s[r][w], q, k[w]);
+    }
+  }
+  const __m512 scale = _mm512_set1_ps(sh.scale);
+  __m512 inv[R];
+  for (int r = 0; r < R; ++r) {
+    for (int w = 0; w < NV; ++w) s[r][w] = _mm512_mul_ps(s[r][w], scale);
+    __m512 top = _mm512_mask_mov_ps(_mm512_set1_ps(-std::numeric_limits<float>::infinity()), tail, s[r][NV - 1]);
+    for (int w = 0; w + 1 < NV; ++w) top = _mm512_max_ps(top, s[r][w]);
+    const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(top));
+    __m512 sum = _mm512_setzero_ps();
+    for (int w = 0; w < NV; ++w) {
+      __m512 e = exp_neg_avx512(_mm512_sub_ps(m, w + 1 < NV ? s[r][w] : _mm512_mask_mov_ps(m, tail, s[r][w])));
+      if (w + 1 == NV) e = _mm512_maskz_mov_ps(tail, e);
+      sum = _mm512_add_ps(sum, e);
+      store<true>(pb + r * kNP + 16 * w, e);
+    }
+    inv[r] = _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));
+  }
+  __m512 acc[R][DV];
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < DV; ++u) acc[r][u] = _mm512_setzero_ps();
+  for (int64_t j2 = 0; j2 < (sh.n + 1) / 2; ++j2) {
+    __m512bh v[DV];
+    for (int u = 0; u < DV; ++u) v[u] = (__m512bh)_mm512_loadu_si512(vp + j2 * kDh + 16 * u);
+    for (int r = 0; r < R; ++r) {
+      const __m512bh p = (__m512bh)_mm512_set1_epi32(dword(pb + r * kNP + 2 * j2));
+      for (int u = 0; u < DV; ++u) acc[r][u] = _mm512_dpbf16_ps(acc[r][u], p, v[u]);
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < DV; ++u) store<true>(out + (i0 + r) * sh.d + h * kDh + 16 * u, _mm512_mul_ps(acc[r][u], inv[r]));
+}
+
+// kp[c2][j] = key j's channels (2 c2, 2 c2 + 1), zero past the last key; vp[j2][c] = channel c of
+// value rows 2 j2 (low half) and 2 j2 + 1 (high half, zero past the last key).
+template <int NV, int DV>
+MDD_AVX512_BF16 void pack_dp(const c10::BFloat16* qkv, const Shape& sh, int64_t h, int32_t* kp, int32_t* vp) {
+  constexpr int64_t kNP = 16 * NV, kDh = 16 * DV;
+  const int64_t n = sh.n, row = 3 * sh.d;
+  const int32_t* keys = reinterpret_cast<const int32_t*>(qkv + sh.d + h * kDh);  // read only by gathers
+  for (int w = 0; w < NV; ++w) {
+    const __m512i j = _mm512_add_epi32(_mm512_set1_epi32(16 * w),
+                                       _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15));
+    const __mmask16 valid = _mm512_cmplt_epi32_mask(j, _mm512_set1_epi32(static_cast<int32_t>(n)));
+    const __m512i at = _mm512_mullo_epi32(j, _mm512_set1_epi32(static_cast<int32_t>(row / 2)));
+    for (int64_t c2 = 0; c2 < kDh / 2; ++c2)
+      _mm512_storeu_si512(kp + c2 * kNP + 16 * w,
+                          _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), valid, at, keys + c2, 4));
+  }
+  for (int64_t j2 = 0; j2 < (n + 1) / 2; ++j2) {
+    const c10::BFloat16* v0 = qkv + 2 * j2 * row + 2 * sh.d + h * kDh;
+    for (int u = 0; u < DV; ++u) {
+      __m512i lo = _mm512_cvtepu16_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(v0 + 16 * u)));
+      __m512i hi = 2 * j2 + 1 < n
+                       ? _mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm256_loadu_si256(
+                                               reinterpret_cast<const __m256i*>(v0 + row + 16 * u))), 16)
+                       : _mm512_setzero_si512();
+      _mm512_storeu_si512(vp + j2 * kDh + 16 * u, _mm512_or_si512(lo, hi));
+    }
+  }
+}
+
+template <int NV, int DV>
+MDD_AVX512_BF16 void head_dp(const c10::BFloat16* qkv, c10::BFloat16* out, const Shape& sh, int64_t h,
+                             int32_t* kp, int32_t* vp, c10::BFloat16* pb) {
+  constexpr int kRows = DV >= 8 ? 2 : 4;
+  pack_dp<NV, DV>(qkv, sh, h, kp, vp);
+  int64_t i = 0;
+  for (; i + kRows <= sh.n; i += kRows) rows_dp<NV, DV, kRows>(qkv, out, sh, h, i, kp, vp, pb);
+  for (; i < sh.n; ++i) rows_dp<NV, DV, 1>(qkv, out, sh, h, i, kp, vp, pb);
+}
+
+// With AMX (n a multiple of 32, dh of 32): both products on the tile unit, one 16 x 16 fp32 tile
+// (tmm0) at a time from a 16 x 32 bf16 tile (tmm1) and a 16-pair x 16 tile (tmm2) in the layouts
+// above; the softmax between them on the vector unit, as in rows_dp.
+#define MDD_AMX __attribute__((target("avx512f,avx512bw,avx512dq,avx512bf16,amx-tile,amx-bf16")))
+
+bool amx_usable() {
+#ifndef MDD_LINUX_X86
+  return false;
+#else
+  static const bool ok = [] {
+    unsigned a = 0, b = 0, c = 0, d = 0;
+    if (!__get_cpuid_count(7, 0, &a, &b, &c, &d) || !((d >> 22) & 1) || !((d >> 24) & 1)) return false;
+    return syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XFEATURE_XTILEDATA */) == 0;
+  }();
+  return ok;
+#endif
+}
+
+struct alignas(64) TileConfig {
+  uint8_t palette = 1, start_row = 0, reserved[14] = {};
+  uint16_t colsb[16] = {64, 64, 64};
+  uint8_t rows[16] = {16, 16, 16};
+};
+
+template <int NV, int DV>
+MDD_AMX void head_amx(const c10::BFloat16* qkv, c10::BFloat16* out, const Shape& sh, int64_t h,
+                      int32_t* kp, int32_t* vp, c10::BFloat16* pb, float* sf) {
+  static_assert(NV % 2 == 0 && DV % 2 == 0, "AMX steps are 32 keys and 32 channels");
+  constexpr int64_t kN = 16 * NV, kDh = 16 * DV;
+  const int64_t row = 3 * sh.d;
+  pack_dp<NV, DV>(qkv, sh, h, kp, vp);
+  const TileConfig cfg;
+  _tile_loadconfig(&cfg);
+  const c10::BFloat16* q = qkv + h * kDh;
+  for (int qb = 0; qb < NV; ++qb)
+    for (int kb = 0; kb < NV; ++kb) {
+      _tile_zero(0);
+      for (int ks = 0; ks < DV / 2; ++ks) {
+        _tile_loadd(1, q + qb * 16 * row + ks * 32, row * 2);
+        _tile_loadd(2, kp + ks * 16 * kN + kb * 16, kN * 4);
+        _tile_dpbf16ps(0, 1, 2);
+      }
+      _tile_stored(0, sf + qb * 16 * kN + kb * 16, kN * 4);
+    }
+  const __m512 scale = _mm512_set1_ps(sh.scale);
+  alignas(64) float inv[kN];
+  for (int64_t i = 0; i < kN; ++i) {
+    __m512 s[NV];
+    for (int w = 0; w < NV; ++w) s[w] = _mm512_mul_ps(_mm512_loadu_ps(sf + i * kN + 16 * w), scale);
+    __m512 top = s[0];
+    for (int w = 1; w < NV; ++w) top = _mm512_max_ps(top, s[w]);
+    const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(top));
+    __m512 sum = _mm512_setzero_ps();
+    for (int w = 0; w < NV; ++w) {
+      const __m512 e = exp_neg_avx512(_mm512_sub_ps(m, s[w]));
+      sum = _mm512_add_ps(sum, e);
+      store<true>(pb + i * kN + 16 * w, e);
+    }
+    inv[i] = 1.0f / _mm512_reduce_add_ps(sum);
+  }
+  for (int qb = 0; qb < NV; ++qb)
+    for (int cb = 0; cb < DV; ++cb) {
+      _tile_zero(0);
+      for (int ks = 0; ks < NV / 2; ++ks) {
+        _tile_loadd(1, pb + qb * 16 * kN + ks * 32, kN * 2);
+        _tile_loadd(2, vp + ks * 16 * kDh + cb * 16, kDh * 4);
+        _tile_dpbf16ps(0, 1, 2);
+      }
+      _tile_stored(0, sf + qb * 16 * kDh + cb * 16, kDh * 4);
+    }
+  _tile_release();
+  for (int64_t i = 0; i < kN; ++i)
+    for (int u = 0; u < DV; ++u)
+      store<true>(out + i * sh.d + h * kDh + 16 * u, _mm512_mul_ps(_mm512_loadu_ps(sf + i * kDh + 16 * u), _mm512_set1_ps(inv[i])));
+}
+
+using HeadFn = void (*)(const void*, void*, const Shape&, int64_t, float*, float*, float*);  // scratch: kt, vf, p
+
+template <int NV, int DV, typename T>
+HeadFn pick_vector(int64_t n) {
+  if constexpr (std::is_same_v<T, c10::BFloat16> && NV % 2 == 0 && DV % 2 == 0) {
+    if (n == 16 * NV && isa() == Isa::kAvx512Bf16 && amx_usable())  // scratch as kp, vp, then pb and the fp32 tiles after it
+      return [](const void* a, void* o, const Shape& sh, int64_t h, float* kt, float* vf, float* p) {
+        head_amx<NV, DV>(static_cast<const c10::BFloat16*>(a), static_cast<c10::BFloat16*>(o), sh, h,
+                         reinterpret_cast<int32_t*>(kt), reinterpret_cast<int32_t*>(vf),
+                         reinterpret_cast<c10::BFloat16*>(p), p + 16 * NV * 16 * NV);
+      };
+  }
+  if constexpr (std::is_same_v<T, c10::BFloat16>) {
+    if (isa() == Isa::kAvx512Bf16)  // scratch as kp, vp, pb: the buffers are large enough for either layout
+      return [](const void* a, void* o, const Shape& sh, int64_t h, float* kt, float* vf, float* p) {
+        head_dp<NV, DV>(static_cast<const c10::BFloat16*>(a), static_cast<c10::BFloat16*>(o), sh, h,
+                        reinterpret_cast<int32_t*>(kt), reinterpret_cast<int32_t*>(vf),
+                        reinterpret_cast<c10::BFloat16*>(p));
+      };
+  }
+  if (isa() == Isa::kAvx512Bf16)
+    return [](const void* a, void* o, const Shape& sh, int64_t h, float* kt, float* vf, float* p) {
+      head_avx512bf16<NV, DV>(static_cast<const T*>(a), static_cast<T*>(o), sh, h, kt, vf, p);
+    };
+  return [](const void* a, void* o, const Shape& sh, int64_t h, float* kt, float* vf, float* p) {
+    head_avx512<NV, DV>(static_cast<const T*>(a), static_cast<T*>(o), sh, h, kt, vf, p);
+  };
+}
+
+template <int DV, typename T>
+HeadFn pick_keys(int64_t n) {
+  switch ((n + 15) / 16) {
+    case 1: return pick_vector<1, DV, T>(n);
+    case 2: return pick_vector<2, DV, T>(n);
+    case 3: return pick_vector<3, DV, T>(n);
+    case 4: return pick_vector<4, DV, T>(n);
+    default: return nullptr;
+  }
+}
+
+// The vector path for this shape, or null: up to 64 tokens, head widths 16, 32, 64 or 128; AMX for
+// bf16 at 32 or 64 tokens and head widths of 32, 64 or 128.
+template <typename T>
+HeadFn pick(const Shape& sh) {
+  if (isa() == Isa::kScalar) return nullptr;
+  switch (sh.dh) {
+    case 16: return pick_keys<1, T>(sh.n);
+    case 32: return pick_keys<2, T>(sh.n);
+    case 64: return pick_keys<4, T>(sh.n);
+    case 128: return pick_keys<8, T>(sh.n);
+    default: return nullptr;
+  }
+}
+#endif
+
+template <typename T>
+void attend(const at::Tensor& qkv, at::Tensor& out, int64_t heads) {
+  const int64_t b = qkv.size(0);
+  const Shape sh{qkv.size(1), out.size(2), out.size(2) / heads, 1.0f / std::sqrt(static_cast<float>(out.size(2) / heads))};
+  const T* src = qkv.const_data_ptr<T>();
+  T* dst = out.mutable_data_ptr<T>();
+  const int64_t np = 16 * ((sh.n + 15) / 16);
+#ifdef MDD_X86
+  const HeadFn vec = pick<T>(sh);
+#endif
+  at::parallel_for(0, b * heads, 1, [&](int64_t begin, int64_t end) {
+    FlushDenormals ftz;
+    // p: 4 rows of scores or numerators; for the AMX path n x n bf16 numerators and then n x max(n, dh) fp32
+    std::vector<float> kt(sh.dh * np), vf(sh.n * sh.dh), p(4 * std::max(np, sh.dh) + np * np + np * std::max(np, sh.dh));
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t plan = task / heads, h = task % heads;
+      const T* a = src + plan * sh.n * 3 * sh.d;
+      T* o = dst + plan * sh.n * sh.d;
+#ifdef MDD_X86
+      if (vec) {
+        vec(a, o, sh, h, kt.data(), vf.data(), p.data());
+        continue;
+      }
+#endif
+      head_scalar(a, o, sh, h, p.data());
+    }
+  });
+}
+
+at::Tensor attention(const at::Tensor& qkv_in, int64_t heads) {
+  TORCH_CHECK(qkv_in.device().is_cpu(), "mdd::attention: qkv must be a CPU tensor");
+  TORCH_CHECK(qkv_in.dim() == 3 && qkv_in.size(2) % (3 * heads) == 0,
+              "mdd::attention: qkv must be (B, n, 3 d) with d a multiple of heads, got ", qkv_in.sizes());
+  TORCH_CHECK(qkv_in.scalar_type() == at::kFloat || qkv_in.scalar_type() == at::kBFloat16,
+              "mdd::attention: qkv must be float32 or bfloat16, got ", qkv_in.scalar_type());
+  at::Tensor qkv = qkv_in.contiguous();
+  at::Tensor out = at::empty({qkv.size(0), qkv.size(1), qkv.size(2) / 3}, qkv.options());
+  if (qkv.scalar_type() == at::kFloat) {
+    attend<float>(qkv, out, heads);
+  } else {
+    attend<c10::BFloat16>(qkv, out, heads);
+  }
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(mdd, m) {
+  m.def("attention(Tensor qkv, int heads) -> Tensor");
+}
+
+TORCH_LIBRARY_IMPL(mdd, CPU, m) {
+  m.impl("attention", &attention);
+}

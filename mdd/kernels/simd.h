@@ -1,0 +1,104 @@
+// Vector math shared by mdd's CPU kernels: AVX-512 exp, bfloat16 loads and stores, ISA dispatch,
+// and a guard that flushes denormals while a kernel runs.
+
+#pragma once
+
+#include <c10/util/BFloat16.h>
+
+#include <cstdint>
+
+#if defined(__x86_64__) || defined(_M_X64)
+#include <immintrin.h>
+#define MDD_X86 1
+#endif
+
+namespace mdd_simd {
+
+#ifdef MDD_X86
+#define MDD_AVX512 __attribute__((target("avx512f,avx512bw,avx512dq")))
+#define MDD_AVX512_BF16 __attribute__((target("avx512f,avx512bw,avx512dq,avx512bf16")))
+
+// exp(-u) = 2^n exp(r), n = round(-u / ln 2), r = -u - n ln 2 (ln 2 in two parts), |r| <= ln(2) / 2.
+// -u is clamped at 88 so that 1 + exp(-u) stays finite; below -88 the result is 0 (scalef).
+MDD_AVX512 inline __m512 exp_neg_avx512(__m512 u) {
+  __m512 v = _mm512_min_ps(_mm512_sub_ps(_mm512_setzero_ps(), u), _mm512_set1_ps(88.0f));
+  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(v, _mm512_set1_ps(1.44269504088896341f)),
+                                  _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), v);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+  // Taylor to r^6, within 2e-7 relative on |r| <= 0.35, evaluated in Estrin's scheme (a short dependency chain)
+  __m512 r2 = _mm512_mul_ps(r, r);
+  __m512 p01 = _mm512_add_ps(_mm512_set1_ps(1.0f), r);
+  __m512 p23 = _mm512_fmadd_ps(_mm512_set1_ps(1.0f / 6), r, _mm512_set1_ps(0.5f));
+  __m512 p45 = _mm512_fmadd_ps(_mm512_set1_ps(1.0f / 120), r, _mm512_set1_ps(1.0f / 24));
+  __m512 p46 = _mm512_fmadd_ps(_mm512_set1_ps(1.0f / 720), r2, p45);
+  __m512 p = _mm512_fmadd_ps(_mm512_fmadd_ps(p46, r2, p23), r2, p01);
+  return _mm512_scalef_ps(p, n);
+}
+
+MDD_AVX512 inline __m512 load_bf16(const c10::BFloat16* p) {
+  __m256i h = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(p));
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+}
+
+// Round to nearest even, NaN to a quiet NaN (c10::BFloat16's rounding); with AVX512-BF16 one instruction.
+template <bool kBF16Unit>
+MDD_AVX512 inline void store_bf16(c10::BFloat16* p, __m512 v);
+
+template <>
+MDD_AVX512 inline void store_bf16<false>(c10::BFloat16* p, __m512 v) {
+  __m512i bits = _mm512_castps_si512(v);
+  __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(bits, 16), _mm512_set1_epi32(1));
+  __m512i rounded = _mm512_srli_epi32(_mm512_add_epi32(bits, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF))), 16);
+  __mmask16 nan = _mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q);
+  rounded = _mm512_mask_mov_epi32(rounded, nan, _mm512_set1_epi32(0x7FC0));
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), _mm512_cvtepi32_epi16(rounded));
+}
+
+template <>
+MDD_AVX512_BF16 inline void store_bf16<true>(c10::BFloat16* p, __m512 v) {
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), (__m256i)_mm512_cvtneps_pbh(v));
+}
+
+MDD_AVX512 inline __m512 load(const float* p) { return _mm512_loadu_ps(p); }
+MDD_AVX512 inline __m512 load(const c10::BFloat16* p) { return load_bf16(p); }
+
+template <bool kBF16Unit>
+MDD_AVX512 inline void store(float* p, __m512 v) { _mm512_storeu_ps(p, v); }
+template <bool kBF16Unit>
+MDD_AVX512_BF16 inline void store(c10::BFloat16* p, __m512 v) { store_bf16<kBF16Unit>(p, v); }
+
+enum class Isa { kScalar, kAvx512, kAvx512Bf16 };
+
+inline Isa isa() {
+  static const Isa best = [] {
+    if (!(__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+          __builtin_cpu_supports("avx512dq")))
+      return Isa::kScalar;
+    return __builtin_cpu_supports("avx512bf16") ? Isa::kAvx512Bf16 : Isa::kAvx512;
+  }();
+  return best;
+}
+#endif
+
+#ifdef MDD_X86
+// Flush-to-zero and denormals-are-zero on this thread while a kernel's range runs. exp's tails
+// (and GELU's 1 / (1 + e^88) and the products after it) are denormal, and each vector holding one
+// takes a microcode assist: GELU inputs of standard deviation 6-16 ran 10-20x slower. Flushed,
+// those values are 0 instead of below 1.2e-38 (bf16 keeps fp32's exponent range, so they would
+// have been stored as they were).
+class FlushDenormals {
+ public:
+  FlushDenormals() : saved_(_mm_getcsr()) { _mm_setcsr(saved_ | 0x8040u); }
+  ~FlushDenormals() { _mm_setcsr(saved_); }
+  FlushDenormals(const FlushDenormals&) = delete;
+  FlushDenormals& operator=(const FlushDenormals&) = delete;
+
+ private:
+  unsigned saved_;
+};
+#else
+struct FlushDenormals {};
+#endif
+
+}  // namespace mdd_simd
