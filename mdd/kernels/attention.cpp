@@ -2,13 +2,17 @@
 // read straight from the fused QKV projection's output (B, n, 3d) and written as (B, n, d), the
 // layout the output projection reads.
 //
-// A plan has at most a few dozen tokens, so one head of one plan is a 32 x 32 problem: inductor
+// A plan has at most a few dozen tokens, so one head of one plan is a 32 x 32 problem. Inductor
 // runs it as a transpose kernel, two batched matmuls of 32 x 32 x 64 per head and a softmax kernel
-// between them, each a pass over memory. Here each (plan, head) is one task held in L1: the keys
-// transposed and the values widened to fp32 once, then per query a row of scores (FMAs over the
-// head's channels, one vector per 16 keys), its softmax with simd.h's exp, and the weighted sum of
-// the values. Scores, softmax and sums stay in fp32 (inductor's path rounds the scores and the
-// probabilities to bf16); the output is rounded once.
+// between them, each a pass over memory. Here each (plan, head) is one task held in L1, in one of
+// three ways (fastest first, by what the CPU and the shape allow):
+// - head_amx: both products on AMX tiles, the softmax between them on the vector unit;
+// - head_dp: the same with AVX512-BF16 pairwise dot products;
+// - head_<isa>: fp32 FMAs over the keys transposed and the values widened once;
+// and head_scalar for anything else. Scores, softmax and sums stay in fp32 (inductor's path rounds
+// the scores to bf16); the bf16 paths round the softmax numerators for the second product, as
+// inductor's rounds its probabilities, and the output once. Measured here, a (plan, head) takes
+// 1.6-1.8 us on AMX and 3.5-3.8 us on either vector path, which is no faster than inductor's.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -17,18 +21,18 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <type_traits>
+#include <vector>
+
 #if defined(__x86_64__) && defined(__linux__)
 #include <cpuid.h>
 #include <sys/syscall.h>
 #include <unistd.h>
 #define MDD_LINUX_X86 1
 #endif
-
-#include <cstdint>
-#include <cstring>
-#include <limits>
-#include <type_traits>
-#include <vector>
 
 #include "simd.h"
 
