@@ -70,6 +70,23 @@ void head_scalar(const T* qkv, T* out, const Shape& sh, int64_t h, float* s) {
 }
 
 #ifdef MDD_X86
+// One row's softmax numerators in place: s (16 NV scores, valid where the last vector's `tail`
+// mask is set) becomes exp(s - max), zero past the last key; returns 1 / their sum, broadcast.
+template <int NV>
+MDD_AVX512 inline __m512 softmax_numerators(__m512 (&s)[NV], __mmask16 tail) {
+  __m512 top = _mm512_mask_mov_ps(_mm512_set1_ps(-std::numeric_limits<float>::infinity()), tail, s[NV - 1]);
+  for (int w = 0; w + 1 < NV; ++w) top = _mm512_max_ps(top, s[w]);
+  const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(top));
+  __m512 sum = _mm512_setzero_ps();
+  for (int w = 0; w < NV; ++w) {
+    const bool last = w + 1 == NV;
+    s[w] = exp_neg_avx512(_mm512_sub_ps(m, last ? _mm512_mask_mov_ps(m, tail, s[w]) : s[w]));
+    if (last) s[w] = _mm512_maskz_mov_ps(tail, s[w]);
+    sum = _mm512_add_ps(sum, s[w]);
+  }
+  return _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));
+}
+
 // One (plan, head) with NV vectors of 16 keys (n <= 16 NV) and DV vectors of 16 channels (dh = 16 DV),
 // R query rows at a time, so that R x NV score and R x DV output accumulators hide the FMA latency.
 // Scratch: kt (dh x 16 NV: the keys transposed, zero-padded), vf (n x dh: the values in fp32), and
@@ -98,17 +115,8 @@ void head_scalar(const T* qkv, T* out, const Shape& sh, int64_t h, float* s) {
     }                                                                                                           \
     __m512 inv[R];                                                                                              \
     for (int r = 0; r < R; ++r) {                                                                               \
-      __m512 top = _mm512_mask_mov_ps(_mm512_set1_ps(-std::numeric_limits<float>::infinity()), tail, s[r][NV - 1]); \
-      for (int w = 0; w + 1 < NV; ++w) top = _mm512_max_ps(top, s[r][w]);                                       \
-      const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(top));                                              \
-      __m512 sum = _mm512_setzero_ps();                                                                         \
-      for (int w = 0; w < NV; ++w) {                                                                            \
-        __m512 e = exp_neg_avx512(_mm512_sub_ps(m, w + 1 < NV ? s[r][w] : _mm512_mask_mov_ps(m, tail, s[r][w]))); \
-        if (w + 1 == NV) e = _mm512_maskz_mov_ps(tail, e);                                                      \
-        sum = _mm512_add_ps(sum, e);                                                                            \
-        _mm512_storeu_ps(p + r * kW + 16 * w, e);                                                               \
-      }                                                                                                         \
-      inv[r] = _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));                                                \
+      inv[r] = softmax_numerators<NV>(s[r], tail);                                                              \
+      for (int w = 0; w < NV; ++w) _mm512_storeu_ps(p + r * kW + 16 * w, s[r][w]);                              \
     }                                                                                                           \
     __m512 acc[R][DV];                                                                                          \
     for (int r = 0; r < R; ++r)                                                                                 \
@@ -183,17 +191,8 @@ MDD_AVX512_BF16 void rows_dp(const c10::BFloat16* qkv, c10::BFloat16* out, const
   __m512 inv[R];
   for (int r = 0; r < R; ++r) {
     for (int w = 0; w < NV; ++w) s[r][w] = _mm512_mul_ps(s[r][w], scale);
-    __m512 top = _mm512_mask_mov_ps(_mm512_set1_ps(-std::numeric_limits<float>::infinity()), tail, s[r][NV - 1]);
-    for (int w = 0; w + 1 < NV; ++w) top = _mm512_max_ps(top, s[r][w]);
-    const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(top));
-    __m512 sum = _mm512_setzero_ps();
-    for (int w = 0; w < NV; ++w) {
-      __m512 e = exp_neg_avx512(_mm512_sub_ps(m, w + 1 < NV ? s[r][w] : _mm512_mask_mov_ps(m, tail, s[r][w])));
-      if (w + 1 == NV) e = _mm512_maskz_mov_ps(tail, e);
-      sum = _mm512_add_ps(sum, e);
-      store<true>(pb + r * kNP + 16 * w, e);
-    }
-    inv[r] = _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));
+    inv[r] = softmax_numerators<NV>(s[r], tail);
+    for (int w = 0; w < NV; ++w) store<true>(pb + r * kNP + 16 * w, s[r][w]);
   }
   __m512 acc[R][DV];
   for (int r = 0; r < R; ++r)
@@ -273,6 +272,19 @@ struct alignas(64) TileConfig {
   uint8_t rows[16] = {16, 16, 16};
 };
 
+// c (16 x 16 fp32, row stride ldc) = a (16 rows of bf16, stride lda) times b (pairs of rows as
+// dwords, stride ldb), over `steps` steps of 32 along the reduction.
+MDD_AMX inline void tile_product(const c10::BFloat16* a, int64_t lda, const int32_t* b, int64_t ldb, int steps,
+                                 float* c, int64_t ldc) {
+  _tile_zero(0);
+  for (int k = 0; k < steps; ++k) {
+    _tile_loadd(1, a + 32 * k, lda * 2);
+    _tile_loadd(2, b + 16 * k * ldb, ldb * 4);
+    _tile_dpbf16ps(0, 1, 2);
+  }
+  _tile_stored(0, c, ldc * 4);
+}
+
 template <int NV, int DV>
 MDD_AMX void head_amx(const c10::BFloat16* qkv, c10::BFloat16* out, const Shape& sh, int64_t h,
                       int32_t* kp, int32_t* vp, c10::BFloat16* pb, float* sf) {
@@ -284,41 +296,19 @@ MDD_AMX void head_amx(const c10::BFloat16* qkv, c10::BFloat16* out, const Shape&
   _tile_loadconfig(&cfg);
   const c10::BFloat16* q = qkv + h * kDh;
   for (int qb = 0; qb < NV; ++qb)
-    for (int kb = 0; kb < NV; ++kb) {
-      _tile_zero(0);
-      for (int ks = 0; ks < DV / 2; ++ks) {
-        _tile_loadd(1, q + qb * 16 * row + ks * 32, row * 2);
-        _tile_loadd(2, kp + ks * 16 * kN + kb * 16, kN * 4);
-        _tile_dpbf16ps(0, 1, 2);
-      }
-      _tile_stored(0, sf + qb * 16 * kN + kb * 16, kN * 4);
-    }
+    for (int kb = 0; kb < NV; ++kb)
+      tile_product(q + qb * 16 * row, row, kp + kb * 16, kN, DV / 2, sf + qb * 16 * kN + kb * 16, kN);
   const __m512 scale = _mm512_set1_ps(sh.scale);
   alignas(64) float inv[kN];
   for (int64_t i = 0; i < kN; ++i) {
     __m512 s[NV];
     for (int w = 0; w < NV; ++w) s[w] = _mm512_mul_ps(_mm512_loadu_ps(sf + i * kN + 16 * w), scale);
-    __m512 top = s[0];
-    for (int w = 1; w < NV; ++w) top = _mm512_max_ps(top, s[w]);
-    const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(top));
-    __m512 sum = _mm512_setzero_ps();
-    for (int w = 0; w < NV; ++w) {
-      const __m512 e = exp_neg_avx512(_mm512_sub_ps(m, s[w]));
-      sum = _mm512_add_ps(sum, e);
-      store<true>(pb + i * kN + 16 * w, e);
-    }
-    inv[i] = 1.0f / _mm512_reduce_add_ps(sum);
+    inv[i] = _mm512_cvtss_f32(softmax_numerators<NV>(s, __mmask16(0xFFFF)));
+    for (int w = 0; w < NV; ++w) store<true>(pb + i * kN + 16 * w, s[w]);
   }
   for (int qb = 0; qb < NV; ++qb)
-    for (int cb = 0; cb < DV; ++cb) {
-      _tile_zero(0);
-      for (int ks = 0; ks < NV / 2; ++ks) {
-        _tile_loadd(1, pb + qb * 16 * kN + ks * 32, kN * 2);
-        _tile_loadd(2, vp + ks * 16 * kDh + cb * 16, kDh * 4);
-        _tile_dpbf16ps(0, 1, 2);
-      }
-      _tile_stored(0, sf + qb * 16 * kDh + cb * 16, kDh * 4);
-    }
+    for (int cb = 0; cb < DV; ++cb)
+      tile_product(pb + qb * 16 * kN, kN, vp + cb * 16, kDh, NV / 2, sf + qb * 16 * kDh + cb * 16, kDh);
   _tile_release();
   for (int64_t i = 0; i < kN; ++i)
     for (int u = 0; u < DV; ++u)

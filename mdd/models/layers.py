@@ -107,12 +107,17 @@ class SelfAttention(nn.Module):
         return self.proj(out.transpose(1, 2).reshape(b, -1, d))
 
 
+def _kernels_apply(x: torch.Tensor) -> bool:
+    """Whether the graph being compiled can call mdd's CPU kernels (mdd.kernels) on ``x``."""
+    return (torch.compiler.is_compiling() and kernels.loaded() and x.device.type == "cpu"
+            and x.dtype in (torch.float32, torch.bfloat16))
+
+
 def _inference_kernel(x: torch.Tensor) -> bool:
-    """Whether a compiled inference graph runs mdd's attention kernel (mdd.kernels): one task per
-    plan and head held in cache, instead of inductor's transposes, two batched matmuls and a
-    softmax, each a pass over memory. Training keeps the code below, which autograd differentiates."""
-    return (torch.compiler.is_compiling() and not torch.is_grad_enabled() and kernels.loaded()
-            and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16))
+    """Whether a compiled inference graph runs mdd's attention kernel: one task per plan and head
+    held in cache, instead of inductor's transposes, two batched matmuls and a softmax, each a pass
+    over memory. Training keeps SelfAttention's own code, which autograd differentiates."""
+    return _kernels_apply(x) and not torch.is_grad_enabled()
 
 
 class TanhGELU(nn.Module):
@@ -136,7 +141,7 @@ class TanhGELU(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not torch.compiler.is_compiling():
             return F.gelu(x, approximate="tanh")
-        if kernels.loaded() and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16):
+        if _kernels_apply(x):
             if torch.is_grad_enabled():
                 return kernels.gelu_tanh(x)
             if self.inplace:
