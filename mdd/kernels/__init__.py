@@ -14,7 +14,7 @@
 Both are opaque ops to torch.compile, used only where they win (x86 with AVX-512) and only under
 torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vector math).
 
-The source is compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 10 s) and
+The sources are compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 25 s) and
 cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build them (no compiler) keeps
 inductor's own code, with one warning; ``MDD_NO_KERNELS=1`` turns the kernels off.
 """
