@@ -1,5 +1,7 @@
-"""mdd's own CPU kernel (the tanh GELU): the same function as F.gelu, forward and backward, and
-used by compiled training graphs only."""
+"""mdd's own CPU kernels: the tanh GELU (the same function as F.gelu, forward and backward, to
+fp32's or bf16's precision) and short-plan attention, and where compiled graphs use them."""
+
+import math
 
 import pytest
 import torch
@@ -13,6 +15,18 @@ needs_kernels = pytest.mark.skipif(not kernels.prepare(), reason="mdd.kernels is
 
 def _gelu64(x: torch.Tensor) -> torch.Tensor:
     return F.gelu(x.double(), approximate="tanh")
+
+
+def _gelu64_sigmoid(x: torch.Tensor) -> torch.Tensor:
+    """The same function as x sigmoid(2z): in double, 1 + tanh(z) cancels for z below about -15
+    (x < -7), where the bf16 path's error is measured relative to tiny values."""
+    x = x.double()
+    return x * torch.sigmoid(2 * math.sqrt(2 / math.pi) * (x + 0.044715 * x**3))
+
+
+def _bf16_inputs() -> torch.Tensor:
+    torch.manual_seed(1)
+    return torch.cat([4 * torch.randn(200_003), torch.linspace(-12, 12, 48_001)]).bfloat16()  # 4 in the scalar tail
 
 
 def _assert_within_4_fp32_ulp(y: torch.Tensor, ref: torch.Tensor) -> None:
@@ -42,15 +56,41 @@ def test_a_machine_that_cannot_build_the_kernels_keeps_inductors_code(monkeypatc
 
 
 @needs_kernels
-def test_forward_is_gelu_to_a_few_fp32_ulp_and_rounds_like_bf16():
+def test_forward_is_gelu_to_a_few_fp32_ulp():
     x = _inputs(torch.float32)
     y = kernels.gelu_tanh(x)
     _assert_within_4_fp32_ulp(y, _gelu64(x))
-    xb = x.bfloat16()
-    # bf16 in, bf16 out: the fp32 result rounded to nearest even, exactly as a cast does
-    assert torch.equal(kernels.gelu_tanh(xb), kernels.gelu_tanh(xb.float()).bfloat16())
-    torch.testing.assert_close(kernels.gelu_tanh(xb), F.gelu(xb.float(), approximate="tanh").bfloat16(),
-                               atol=1e-6, rtol=2**-7)  # within one bf16 rounding step
+
+
+@needs_kernels
+def test_the_bf16_path_is_within_one_bf16_step_and_mostly_rounds_exactly():
+    """bf16 in, bf16 out: computed to about 1.4e-4 relative before rounding (half the instructions
+    of the fp32 path), so the result is the correctly rounded GELU, or its neighbour where the
+    exact value lies within that error of a rounding boundary."""
+    x = _bf16_inputs()
+    exact = _gelu64_sigmoid(x)
+    rounded = exact.float().bfloat16().double()
+    y = kernels.gelu_tanh(x).double()
+    normal = rounded.abs() > 1e-36  # below, denormals flush to zero (test_the_kernels_flush_denormals_to_zero)
+    steps = ((y - rounded).abs() / (torch.finfo(torch.bfloat16).eps * rounded.abs()))[normal]
+    assert steps.max() <= 1.0
+    assert (steps == 0).float().mean() >= 0.99  # measured 0.993
+
+
+@needs_kernels
+def test_the_bf16_backward_is_the_derivative_to_bf16_rounding():
+    """Measured against |grad| 2^-8, bf16's rounding step: the bf16 path's error equals the fp32
+    path's rounded to bf16 (1.12 steps at the worst input; the derivative crosses zero near -0.75,
+    so relative to its own value neither is bounded)."""
+    x = _bf16_inputs()
+    g = torch.randn(x.shape).bfloat16()
+    x64 = x.double().requires_grad_()
+    (ref,) = torch.autograd.grad(_gelu64_sigmoid(x64), x64, g.double())
+    scale = g.double().abs() * 2**-8
+    fast = torch.ops.mdd.gelu_tanh_backward(g, x).double()
+    accurate = torch.ops.mdd.gelu_tanh_backward(g.float(), x.float()).bfloat16().double()
+    for out in (fast, accurate):
+        assert ((out - ref).abs() <= 1.15 * scale + 1e-30).all()
 
 
 @needs_kernels

@@ -2,9 +2,14 @@
 //
 // gelu(x) = x * sigmoid(u), u = 2 c (x + a x^3), c = sqrt(2/pi), a = 0.044715: the same function
 // as 0.5 x (1 + tanh(c (x + a x^3))). Compared with what inductor generates for it (a 1-ULP
-// library exp and an IEEE divide per element), the AVX-512 path below uses a degree-6 exp after
-// Cody-Waite reduction and a Newton-refined reciprocal: within 4 fp32 ULP of the exact value,
-// far below bfloat16's rounding, at roughly 0.55-0.7 of the time. Any other CPU gets the scalar loop.
+// library exp and an IEEE divide per element), the AVX-512 paths below use a polynomial exp and
+// the hardware's reciprocal estimate, with as much accuracy as the tensor's dtype keeps:
+// - float32: a degree-6 exp after Cody-Waite reduction, a Newton-refined reciprocal, within 4
+//   fp32 ULP of the exact value;
+// - bfloat16: 2^f to degree 3 and the bare 14-bit reciprocal, about 1.4e-4 relative before the
+//   result is rounded to bf16's 8 bits (whose rounding step is 2^-8 relative): half the
+//   instructions. The derivative's s (1 - s) is e s^2 there, which does not cancel where s -> 1.
+// Any other CPU gets the scalar loop.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -13,6 +18,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <type_traits>
 
 #include "simd.h"
 
@@ -57,19 +63,63 @@ MDD_AVX512 inline __m512 backward_avx512(__m512 g, __m512 x) {
   return _mm512_mul_ps(g, _mm512_fmadd_ps(_mm512_mul_ps(x, ds), du, s));
 }
 
+// bf16 grade (see the top): e = exp(-u) as 2^w, w = -u log2(e) = x (K + K a x^2), clamped at 126
+// so that 1 + e stays finite; 2^f on |f| <= 1/2 by a relative-error fit (7.5e-5).
+constexpr float kK = -kTwoC * 1.4426950408889634f;
+
+struct Bf16Sigmoid {
+  __m512 e, s;  // exp(-u) and sigmoid(u)
+};
+
+MDD_AVX512 inline Bf16Sigmoid sigmoid_bf16_grade(__m512 x, __m512 x2) {
+  __m512 w = _mm512_min_ps(_mm512_mul_ps(_mm512_fmadd_ps(_mm512_set1_ps(kK * kA), x2, _mm512_set1_ps(kK)), x),
+                           _mm512_set1_ps(126.0f));
+  __m512 n = _mm512_roundscale_ps(w, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 f = _mm512_sub_ps(w, n);
+  __m512 p = _mm512_fmadd_ps(_mm512_set1_ps(0.0551716089f), f, _mm512_set1_ps(0.242611110f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.693260968f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.999928057f));
+  __m512 e = _mm512_scalef_ps(p, n);
+  return {e, _mm512_rcp14_ps(_mm512_add_ps(_mm512_set1_ps(1.0f), e))};
+}
+
+MDD_AVX512 inline __m512 forward_bf16_grade(__m512 x) {
+  return _mm512_mul_ps(x, sigmoid_bf16_grade(x, _mm512_mul_ps(x, x)).s);
+}
+
+MDD_AVX512 inline __m512 backward_bf16_grade(__m512 g, __m512 x) {
+  __m512 x2 = _mm512_mul_ps(x, x);
+  Bf16Sigmoid sg = sigmoid_bf16_grade(x, x2);
+  __m512 du = _mm512_fmadd_ps(_mm512_set1_ps(3.0f * kA * kTwoC), x2, _mm512_set1_ps(kTwoC));
+  __m512 ds = _mm512_mul_ps(sg.e, _mm512_mul_ps(sg.s, sg.s));  // s (1 - s) = e s^2
+  return _mm512_mul_ps(g, _mm512_fmadd_ps(_mm512_mul_ps(x, ds), du, sg.s));
+}
+
+template <typename T>
+MDD_AVX512 inline __m512 forward_vec(__m512 x) {
+  if constexpr (std::is_same_v<T, float>) return forward_avx512(x);
+  else return forward_bf16_grade(x);
+}
+
+template <typename T>
+MDD_AVX512 inline __m512 backward_vec(__m512 g, __m512 x) {
+  if constexpr (std::is_same_v<T, float>) return backward_avx512(g, x);
+  else return backward_bf16_grade(g, x);
+}
+
 // Whole vectors of 16 (the caller finishes the tail with the scalar loop), in two builds: with
 // and without the AVX512-BF16 conversion.
 #define MDD_RANGES(TARGET, UNIT, SUFFIX)                                                                \
   template <typename T>                                                                                 \
   TARGET int64_t forward_range_##SUFFIX(const T* x, T* y, int64_t n) {                                  \
     int64_t i = 0;                                                                                      \
-    for (; i + 16 <= n; i += 16) store<UNIT>(y + i, forward_avx512(load(x + i)));                       \
+    for (; i + 16 <= n; i += 16) store<UNIT>(y + i, forward_vec<T>(load(x + i)));                       \
     return i;                                                                                           \
   }                                                                                                     \
   template <typename T>                                                                                 \
   TARGET int64_t backward_range_##SUFFIX(const T* g, const T* x, T* out, int64_t n) {                   \
     int64_t i = 0;                                                                                      \
-    for (; i + 16 <= n; i += 16) store<UNIT>(out + i, backward_avx512(load(g + i), load(x + i)));       \
+    for (; i + 16 <= n; i += 16) store<UNIT>(out + i, backward_vec<T>(load(g + i), load(x + i)));       \
     return i;                                                                                           \
   }
 MDD_RANGES(MDD_AVX512, false, avx512)
