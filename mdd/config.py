@@ -156,6 +156,10 @@ PROFILES: dict[str, dict[str, Any]] = {
         "plan.candidates": 16,
         "plan.sampling_steps": 10,
         "plan.num_envs": 20,
+        # Frozen graphs recompile in every evaluating process (inductor does not cache them), and
+        # autotuning's GEMM templates cost 53 s of a cold 20-episode kitchen evaluation (183 s
+        # against 130) and 23 s of a warm one, for 5% faster decisions (README, "Performance")
+        "plan.autotune": False,
         "eval.episodes": 20,
     },
     # The quickstart: the cpu profile's networks for 1,500 steps on a 100k-step dataset, one thread

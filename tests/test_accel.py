@@ -109,7 +109,7 @@ def test_inference_autotuning_is_a_switch():
     x, t = torch.randn(4, 6, 3), torch.rand(4)
     with torch.no_grad():
         torch.testing.assert_close(plain(x, t), model(x, t), atol=1e-5, rtol=1e-4)
-    assert resolve("cpu").plan.autotune and not resolve("quick").plan.autotune
+    assert resolve("paper").plan.autotune and not resolve("cpu").plan.autotune and not resolve("quick").plan.autotune
 
 
 def test_a_backward_graph_that_fails_to_build_falls_back_to_eager(umaze_dataset_path, caplog):
