@@ -5,8 +5,8 @@
   every DiT and critic block, and on an AVX-512 CPU the kernel here computes it at well under
   inductor's cost, as precisely as the tensor's dtype keeps: a few fp32 ULP from the exact value
   for float32, one bf16 rounding step at most (and usually none) for bfloat16; it flushes its
-  denormal tails to zero, which would otherwise cost a microcode assist per vector. Training graphs call it forward and backward,
-  inference graphs in place on the matmul's output.
+  denormal tails to zero, which would otherwise cost a microcode assist per vector. Training
+  graphs call it forward and backward, inference graphs in place on the matmul's output.
 - Self-attention of short plans, for inference graphs (``attention.cpp``): one task per plan and
   head, held in cache, from the fused QKV projection's output to the output projection's input,
   on AMX tiles where the CPU has them. Inductor runs the same as transposes, two batched matmuls

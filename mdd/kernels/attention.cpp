@@ -87,6 +87,23 @@ MDD_AVX512 inline __m512 softmax_numerators(__m512 (&s)[NV], __mmask16 tail) {
   return _mm512_set1_ps(1.0f / _mm512_reduce_add_ps(sum));
 }
 
+// acc[r] += sum over c < count of a[r * a_stride + c] * b[c * b_stride ..+ 16 W]: R rows of
+// broadcast-times-row FMAs, the shape of both of a head's products (q k^T, then p v).
+template <int R, int W>
+MDD_AVX512 inline void rank1_updates(__m512 (&acc)[R][W], const float* a, int64_t a_stride, const float* b,
+                                     int64_t b_stride, int64_t count) {
+  for (int r = 0; r < R; ++r)
+    for (int w = 0; w < W; ++w) acc[r][w] = _mm512_setzero_ps();
+  for (int64_t c = 0; c < count; ++c) {
+    __m512 row[W];
+    for (int w = 0; w < W; ++w) row[w] = _mm512_loadu_ps(b + c * b_stride + 16 * w);
+    for (int r = 0; r < R; ++r) {
+      const __m512 ac = _mm512_set1_ps(a[r * a_stride + c]);
+      for (int w = 0; w < W; ++w) acc[r][w] = _mm512_fmadd_ps(ac, row[w], acc[r][w]);
+    }
+  }
+}
+
 // One (plan, head) with NV vectors of 16 keys (n <= 16 NV) and DV vectors of 16 channels (dh = 16 DV),
 // R query rows at a time, so that R x NV score and R x DV output accumulators hide the FMA latency.
 // Scratch: kt (dh x 16 NV: the keys transposed, zero-padded), vf (n x dh: the values in fp32), and
@@ -103,32 +120,14 @@ MDD_AVX512 inline __m512 softmax_numerators(__m512 (&s)[NV], __mmask16 tail) {
         _mm512_storeu_ps(p + r * kW + 16 * u,                                                                   \
                          _mm512_mul_ps(load(qkv + (i0 + r) * row + h * kDh + 16 * u), _mm512_set1_ps(sh.scale))); \
     __m512 s[R][NV];                                                                                            \
-    for (int r = 0; r < R; ++r)                                                                                 \
-      for (int w = 0; w < NV; ++w) s[r][w] = _mm512_setzero_ps();                                               \
-    for (int64_t c = 0; c < kDh; ++c) {                                                                         \
-      __m512 k[NV];                                                                                             \
-      for (int w = 0; w < NV; ++w) k[w] = _mm512_loadu_ps(kt + c * kNP + 16 * w);                               \
-      for (int r = 0; r < R; ++r) {                                                                             \
-        const __m512 qc = _mm512_set1_ps(p[r * kW + c]);                                                        \
-        for (int w = 0; w < NV; ++w) s[r][w] = _mm512_fmadd_ps(qc, k[w], s[r][w]);                              \
-      }                                                                                                         \
-    }                                                                                                           \
+    rank1_updates<R, NV>(s, p, kW, kt, kNP, kDh);                                                               \
     __m512 inv[R];                                                                                              \
     for (int r = 0; r < R; ++r) {                                                                               \
       inv[r] = softmax_numerators<NV>(s[r], tail);                                                              \
       for (int w = 0; w < NV; ++w) _mm512_storeu_ps(p + r * kW + 16 * w, s[r][w]);                              \
     }                                                                                                           \
     __m512 acc[R][DV];                                                                                          \
-    for (int r = 0; r < R; ++r)                                                                                 \
-      for (int u = 0; u < DV; ++u) acc[r][u] = _mm512_setzero_ps();                                             \
-    for (int64_t j = 0; j < sh.n; ++j) {                                                                        \
-      __m512 v[DV];                                                                                             \
-      for (int u = 0; u < DV; ++u) v[u] = _mm512_loadu_ps(vf + j * kDh + 16 * u);                               \
-      for (int r = 0; r < R; ++r) {                                                                             \
-        const __m512 pj = _mm512_set1_ps(p[r * kW + j]);                                                        \
-        for (int u = 0; u < DV; ++u) acc[r][u] = _mm512_fmadd_ps(pj, v[u], acc[r][u]);                          \
-      }                                                                                                         \
-    }                                                                                                           \
+    rank1_updates<R, DV>(acc, p, kW, vf, kDh, sh.n);                                                            \
     for (int r = 0; r < R; ++r)                                                                                 \
       for (int u = 0; u < DV; ++u)                                                                              \
         store<UNIT>(out + (i0 + r) * sh.d + h * kDh + 16 * u, _mm512_mul_ps(acc[r][u], inv[r]));                \
