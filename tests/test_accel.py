@@ -1,5 +1,9 @@
 """Precision and compilation: configuration, agreement with the eager fp32 path, clean fallback."""
 
+import platform
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -157,3 +161,46 @@ def test_inference_graphs_freeze_their_weights(monkeypatch):
     with torch.no_grad():
         torch.testing.assert_close(fn(x, t), model(x, t), atol=1e-5, rtol=1e-4)
     assert frozen == [1] and not inductor_config.freezing  # patched for the call only
+
+
+_REUSE_PROBE = """
+import ctypes, resource, sys
+from mdd import accel
+if sys.argv[1] == "keep":
+    assert accel.keep_freed_memory()
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+n = 20 << 20  # an activation-sized block, under glibc's 32 MiB mmap ceiling
+def use_and_free():
+    p = libc.malloc(n); ctypes.memset(p, 1, n); libc.free(p)
+use_and_free()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    use_and_free()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"), reason="glibc only")
+def test_kept_heap_memory_is_reused_without_fresh_page_faults():
+    def faults(mode: str) -> int:
+        out = subprocess.run([sys.executable, "-c", _REUSE_PROBE, mode], capture_output=True, text=True, check=True)
+        return int(out.stdout.split()[-1])
+
+    pages = 5 * (20 << 20) // 4096
+    assert faults("default") > pages // 10  # glibc hands the block back and faults it in again
+    assert faults("keep") < 100
+
+
+def test_training_keeps_freed_memory_unless_told_not_to(umaze_dataset_path, monkeypatch):
+    from mdd.data import storage
+    from mdd.tasks import get_task
+    from mdd.train import Trainer
+
+    calls = []
+    monkeypatch.setattr(accel, "keep_freed_memory", lambda: calls.append(1) or True)
+    task, ds = get_task("maze2d-umaze"), storage.load(umaze_dataset_path)
+    for keep in (True, False):
+        Trainer(task, Schedule.parse("2x10,4x21"), resolve("smoke", overrides={"train.keep_freed_memory": keep}), ds)
+    assert calls == [1]
