@@ -64,7 +64,8 @@ def keep_freed_memory() -> bool:
 
     glibc returns the top of its heap once twice its adaptive mmap threshold lies free there, so
     a training step's multi-megabyte activations come back as fresh pages every step: 2,000-8,000
-    page faults per paper-profile step at about 2.6 us each on a KVM guest, 4-11% of the step.
+    page faults per paper-profile step at about 2.6 us each on a KVM guest, 4-11% of the step;
+    some evaluating processes fall into 17,000-55,000 faults per cpu-profile decision.
     Fixed thresholds keep that memory in the process, whose RSS stays at the peak it reached
     anyway. Blocks over 32 MiB (glibc's largest mmap threshold) are still mapped per use.
     A no-op returning False away from glibc.

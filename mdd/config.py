@@ -95,6 +95,7 @@ class PlanConfig:
     precision: str = "auto"  # as train.precision; checkpoints are fp32 and evaluate in either
     compile: bool = True  # torch.compile the eval networks with frozen weights
     autotune: bool = True  # CPU: autotune inductor's GEMM templates, C++ wrapper (faster decisions, longer compile)
+    keep_freed_memory: bool = True  # as train.keep_freed_memory, for an evaluating process
 
 
 @dataclass

@@ -36,6 +36,8 @@ class MCSSPlanner:
         cfg = agent.cfg.plan
         self.dtype = accel.compute_dtype(cfg.precision, self.device)
         accel.configure_backends(self.device)
+        if cfg.keep_freed_memory:
+            accel.keep_freed_memory()
         nets = (agent.planner_ema.model, agent.critic, agent.invdyn_ema.model)
         for model in nets:
             model.eval()

@@ -204,3 +204,19 @@ def test_training_keeps_freed_memory_unless_told_not_to(umaze_dataset_path, monk
     for keep in (True, False):
         Trainer(task, Schedule.parse("2x10,4x21"), resolve("smoke", overrides={"train.keep_freed_memory": keep}), ds)
     assert calls == [1]
+
+
+def test_evaluation_keeps_freed_memory_unless_told_not_to(umaze_dataset_path, monkeypatch):
+    from mdd.data import storage
+    from mdd.planner import MCSSPlanner
+    from mdd.tasks import get_task
+    from mdd.train import Trainer
+
+    task, ds = get_task("maze2d-umaze"), storage.load(umaze_dataset_path)
+    trainer = Trainer(task, Schedule.parse("2x10,4x21"), resolve("smoke", overrides={"plan.compile": False}), ds)
+    calls = []
+    monkeypatch.setattr(accel, "keep_freed_memory", lambda: calls.append(1) or True)
+    for keep in (True, False):
+        trainer.agent.cfg.plan.keep_freed_memory = keep
+        MCSSPlanner(trainer.agent, trainer.normalizer)
+    assert calls == [1]
