@@ -48,8 +48,11 @@ def autocast(dtype: torch.dtype | None, device: str | torch.device) -> contextli
     return torch.autocast(torch.device(device).type, dtype=dtype)
 
 
-def configure_backends(device: str | torch.device) -> None:
-    """TF32 matmuls on CUDA (fp32 paths only; bf16 paths are unaffected)."""
+def configure_backends(device: str | torch.device, keep_memory: bool = False) -> None:
+    """TF32 matmuls on CUDA (fp32 paths only; bf16 paths are unaffected); with ``keep_memory``,
+    freed heap memory stays in the process (``keep_freed_memory``)."""
+    if keep_memory:
+        keep_freed_memory()
     if torch.device(device).type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
@@ -63,7 +66,7 @@ def keep_freed_memory() -> bool:
     """Stop glibc handing freed heap memory back to the OS; True once set (process-wide, never undone).
 
     glibc returns the top of its heap once twice its adaptive mmap threshold lies free there, so
-    a training step's multi-megabyte activations come back as fresh pages every step: 2,000-8,000
+    a training step's multi-megabyte activations come back as fresh pages every step: 1,200-8,500
     page faults per paper-profile step at about 2.6 us each on a KVM guest, 4-11% of the step;
     some evaluating processes fall into 17,000-55,000 faults per cpu-profile decision.
     Fixed thresholds keep that memory in the process, whose RSS stays at the peak it reached

@@ -35,9 +35,7 @@ class MCSSPlanner:
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         cfg = agent.cfg.plan
         self.dtype = accel.compute_dtype(cfg.precision, self.device)
-        accel.configure_backends(self.device)
-        if cfg.keep_freed_memory:
-            accel.keep_freed_memory()
+        accel.configure_backends(self.device, keep_memory=cfg.keep_freed_memory)
         nets = (agent.planner_ema.model, agent.critic, agent.invdyn_ema.model)
         for model in nets:
             model.eval()

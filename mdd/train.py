@@ -98,9 +98,7 @@ class Trainer:
         _set_threads(cfg)
         torch.manual_seed(cfg.train.seed)
         dev = cfg.train.device
-        accel.configure_backends(dev)
-        if cfg.train.keep_freed_memory:
-            accel.keep_freed_memory()
+        accel.configure_backends(dev, keep_memory=cfg.train.keep_freed_memory)
         self.dtype = accel.compute_dtype(cfg.train.precision, dev)
         dataset = dataset.with_state(task.state_dims(cfg.data.state))
         self.windows = WindowDataset(dataset, schedule, task.value, task.rebase_dims, device=dev)
