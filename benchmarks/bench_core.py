@@ -8,8 +8,9 @@
 For each figure: the milliseconds after warm-up (and compilation), the FLOPs of one call
 counted from the shapes (torch.utils.flop_counter on an eager fp32 copy of the same call), the
 achieved GFLOP/s and its fraction of this machine's fp32 and bf16 matmul peaks (2048^2
-matmuls, measured in the same run). ``--vs-dv`` also runs DV's own code at the same config in
-a separate interpreter (../shared/peers/dv_bench.py; its README says how to lay DV out outside
+matmuls, measured in the same run; 512^2 for bf16 on a CPU without bf16 units, where it is
+slow). ``--vs-dv`` also runs DV's own code at the same config in a separate interpreter
+(../shared/peers/dv_bench.py; its README says how to lay DV out outside
 this repository) and reports the speed-up. The timing comes in ``--rounds``, each timing mdd
 and then DV: these machines are shared, and a slow spell skews a single pair of timings (DV's
 decision has measured anywhere from 600 to 970 ms here on one day), so a figure is the median
@@ -35,6 +36,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm.auto import tqdm
 
+from mdd import accel
 from mdd.config import parse_set_args, resolve
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
@@ -90,8 +92,16 @@ def median_ms(fn, repeats: int, warmup: int = 3, sync=lambda: None) -> float:
     return statistics.median(times)
 
 
-def matmul_peak(dtype: torch.dtype, device: str, n: int = 2048) -> float:
+def peak_size(dtype: torch.dtype, device: str) -> int:
+    """2048, except bf16 on a CPU without bf16 units: there a 2048^2 bf16 matmul took 58 s (0.3
+    GFLOP/s, Zen 3 EPYC, 2 threads), so its peak is read at 512^2 (0.23 s)."""
+    slow = dtype == torch.bfloat16 and not device.startswith("cuda") and not accel.cpu_has_bf16_units()
+    return 512 if slow else 2048
+
+
+def matmul_peak(dtype: torch.dtype, device: str, n: int | None = None) -> float:
     """GFLOP/s of an n x n matmul in ``dtype``."""
+    n = n or peak_size(dtype, device)
     a, b = (torch.randn(n, n, device=device).to(dtype) for _ in range(2))
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     ms = median_ms(lambda: a @ b, repeats=10, sync=sync)
@@ -165,10 +175,11 @@ def speedups(r: dict, fig: str) -> list[float]:
     return [d[f"{fig}_ms"] / m[f"{fig}_ms"] for m, d in zip(r["rounds"], r.get("dv_rounds", []))]
 
 
-def table(rows: list[dict], peaks: dict[str, float], machine: str) -> str:
+def table(rows: list[dict], peaks: dict[str, float], machine: str, sizes: dict[str, int]) -> str:
     n = len(rows[0]["rounds"])
-    lines = [f"Machine: {machine}. Matmul peak (2048^2, median of {n} rounds): fp32 {peaks['fp32']:.0f} GFLOP/s, "
-             f"bf16 {peaks['bf16']:.0f} GFLOP/s. Times: medians over {n} rounds (each the median of its repeats); "
+    lines = [f"Machine: {machine}. Matmul peak (median of {n} rounds): fp32 {peaks['fp32']:.0f} GFLOP/s "
+             f"({sizes['fp32']}^2), bf16 {peaks['bf16']:.1f} GFLOP/s ({sizes['bf16']}^2"
+             f"{'' if sizes['bf16'] == 2048 else ', no bf16 units'}). Times: medians over {n} rounds (each the median of its repeats); "
              "speed-up: the median of the rounds' DV/mdd ratios [lowest, highest].", "",
              "| figure | state dim | precision | ms | GFLOP | GFLOP/s | % fp32 peak | % bf16 peak | DV ms | speed-up vs DV |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -235,9 +246,10 @@ def main() -> None:
                 r[f"dv_{fig}_ms"] = round(statistics.median(d[f"{fig}_ms"] for d in r["dv_rounds"]), 1)
     machine = (torch.cuda.get_device_name() if device.startswith("cuda") else
                f"{cpu_name()}, {args.threads} threads") + f", torch {torch.__version__}"
-    print(table(rows, peaks, machine))
+    sizes = {"fp32": peak_size(torch.float32, device), "bf16": peak_size(torch.bfloat16, device)}
+    print(table(rows, peaks, machine, sizes))
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine, "profile": args.profile, "peaks_gflops": peaks,
+        Path(args.json).write_text(json.dumps({"machine": machine, "profile": args.profile, "peaks_gflops": peaks, "peak_sizes": sizes,
                                                "rows": rows}, indent=2))
 
 

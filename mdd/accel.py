@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import logging
 import os
 import platform
@@ -36,10 +37,20 @@ def compute_dtype(precision: str, device: str | torch.device) -> torch.dtype | N
     if precision == "fp32":
         return None
     if precision == "bf16":
+        if kind == "cpu" and not cpu_has_bf16_units():
+            _warn_slow_bf16()
         return torch.bfloat16
     if kind == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
     return torch.bfloat16 if kind == "cpu" and cpu_has_bf16_units() else None
+
+
+@functools.lru_cache(maxsize=1)
+def _warn_slow_bf16() -> None:
+    # Measured on an AMD EPYC (Zen 3, AVX2 only), 2 threads: 2048^2 bf16 matmuls at 0.3 GFLOP/s
+    # against fp32's 119, a [4096, 256] x [256, 1024] Linear under bf16 autocast 6.5x slower.
+    log.warning("precision bf16 on a CPU without bf16 units (AMX or AVX-512-bf16): its matmuls run "
+                "several times slower than fp32 here; precision auto picks fp32 on this CPU")
 
 
 def autocast(dtype: torch.dtype | None, device: str | torch.device) -> contextlib.AbstractContextManager:

@@ -29,6 +29,24 @@ def test_precision_resolution(monkeypatch):
         resolve("smoke", overrides={"plan.solver": "euler"})
 
 
+def test_forced_bf16_on_a_cpu_without_bf16_units_warns_once(monkeypatch, caplog):
+    """Without AMX or AVX-512-bf16 a bf16 matmul falls back to code that is slower than fp32
+    (6.5x on a Zen 3 EPYC for a DiT-sized Linear): asked for anyway, it runs, with one warning."""
+    accel._warn_slow_bf16.cache_clear()
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: False)
+    with caplog.at_level("WARNING", logger="mdd.accel"):
+        assert accel.compute_dtype("bf16", "cpu") is torch.bfloat16
+        assert accel.compute_dtype("bf16", "cpu") is torch.bfloat16
+    assert [r.message for r in caplog.records].count(caplog.records[0].message) == 1
+    assert "without bf16 units" in caplog.text and "auto picks fp32" in caplog.text
+    caplog.clear()
+    accel._warn_slow_bf16.cache_clear()
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: True)
+    with caplog.at_level("WARNING", logger="mdd.accel"):
+        accel.compute_dtype("bf16", "cpu")
+    assert not caplog.records
+
+
 def _tiny_planner():
     torch.manual_seed(0)
     model = DiTPlanner(3, torch.as_tensor(Schedule.parse("2x5").offsets), d_model=32, depth=1, cond_dim=16)
