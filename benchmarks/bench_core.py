@@ -177,9 +177,10 @@ def speedups(r: dict, fig: str) -> list[float]:
 
 def table(rows: list[dict], peaks: dict[str, float], machine: str, sizes: dict[str, int]) -> str:
     n = len(rows[0]["rounds"])
+    no_units = "" if sizes["bf16"] == 2048 else ", no bf16 units"
     lines = [f"Machine: {machine}. Matmul peak (median of {n} rounds): fp32 {peaks['fp32']:.0f} GFLOP/s "
-             f"({sizes['fp32']}^2), bf16 {peaks['bf16']:.1f} GFLOP/s ({sizes['bf16']}^2"
-             f"{'' if sizes['bf16'] == 2048 else ', no bf16 units'}). Times: medians over {n} rounds (each the median of its repeats); "
+             f"({sizes['fp32']}^2), bf16 {peaks['bf16']:.1f} GFLOP/s ({sizes['bf16']}^2{no_units}). "
+             f"Times: medians over {n} rounds (each the median of its repeats); "
              "speed-up: the median of the rounds' DV/mdd ratios [lowest, highest].", "",
              "| figure | state dim | precision | ms | GFLOP | GFLOP/s | % fp32 peak | % bf16 peak | DV ms | speed-up vs DV |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -249,8 +250,8 @@ def main() -> None:
     sizes = {"fp32": peak_size(torch.float32, device), "bf16": peak_size(torch.bfloat16, device)}
     print(table(rows, peaks, machine, sizes))
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine, "profile": args.profile, "peaks_gflops": peaks, "peak_sizes": sizes,
-                                               "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"machine": machine, "profile": args.profile, "peaks_gflops": peaks,
+                                               "peak_sizes": sizes, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":
