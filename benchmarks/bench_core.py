@@ -99,9 +99,8 @@ def peak_size(dtype: torch.dtype, device: str) -> int:
     return 512 if slow else 2048
 
 
-def matmul_peak(dtype: torch.dtype, device: str, n: int | None = None) -> float:
+def matmul_peak(dtype: torch.dtype, device: str, n: int) -> float:
     """GFLOP/s of an n x n matmul in ``dtype``."""
-    n = n or peak_size(dtype, device)
     a, b = (torch.randn(n, n, device=device).to(dtype) for _ in range(2))
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     ms = median_ms(lambda: a @ b, repeats=10, sync=sync)
@@ -231,8 +230,10 @@ def main() -> None:
     timings: list[list[dict]] = [[] for _ in benches]
     dv_timings: list[dict[int, dict]] = []
     peak_rounds: list[dict[str, float]] = []
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    sizes = {name: peak_size(dtype, device) for name, dtype in dtypes.items()}
     for _ in tqdm(range(args.rounds), desc="rounds", disable=args.rounds == 1):
-        peak_rounds.append({"fp32": matmul_peak(torch.float32, device), "bf16": matmul_peak(torch.bfloat16, device)})
+        peak_rounds.append({name: matmul_peak(dtype, device, sizes[name]) for name, dtype in dtypes.items()})
         for bench, rounds in zip(benches, timings):
             rounds.append(bench.time_round(args.repeats))
         if args.vs_dv:
@@ -247,7 +248,6 @@ def main() -> None:
                 r[f"dv_{fig}_ms"] = round(statistics.median(d[f"{fig}_ms"] for d in r["dv_rounds"]), 1)
     machine = (torch.cuda.get_device_name() if device.startswith("cuda") else
                f"{cpu_name()}, {args.threads} threads") + f", torch {torch.__version__}"
-    sizes = {"fp32": peak_size(torch.float32, device), "bf16": peak_size(torch.bfloat16, device)}
     print(table(rows, peaks, machine, sizes))
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "profile": args.profile, "peaks_gflops": peaks,

@@ -37,7 +37,7 @@ def test_forced_bf16_on_a_cpu_without_bf16_units_warns_once(monkeypatch, caplog)
     with caplog.at_level("WARNING", logger="mdd.accel"):
         assert accel.compute_dtype("bf16", "cpu") is torch.bfloat16
         assert accel.compute_dtype("bf16", "cpu") is torch.bfloat16
-    assert [r.message for r in caplog.records].count(caplog.records[0].message) == 1
+    assert len(caplog.records) == 1
     assert "without bf16 units" in caplog.text and "auto picks fp32" in caplog.text
     caplog.clear()
     accel._warn_slow_bf16.cache_clear()
