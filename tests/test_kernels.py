@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from mdd import accel, kernels
 from mdd.models.layers import SelfAttention, TanhGELU, mlp
 
-needs_kernels = pytest.mark.skipif(not kernels.prepare(), reason="mdd.kernels is used only on x86 CPUs with AVX-512")
+needs_kernels = pytest.mark.skipif(not kernels.prepare(), reason="mdd.kernels is used only on x86 CPUs with AVX-512 or AVX2")
 
 
 def _gelu64(x: torch.Tensor) -> torch.Tensor:
@@ -204,9 +204,9 @@ def _attention_reference(qkv: torch.Tensor, heads: int) -> torch.Tensor:
     return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, width // 3)
 
 
-# (plans, tokens, d_model, heads). Which path each takes on an AVX-512 CPU: 32 and 64 tokens at head
-# widths 32-128 in bf16 go to AMX where the CPU has it; up to 64 tokens at head widths 16-128 to the
-# vector code; 70 tokens or a head width of 48 to the scalar loop.
+# (plans, tokens, d_model, heads). Which path each takes: 32 and 64 tokens at head widths 32-128 in
+# bf16 go to AMX where the CPU has it; up to 64 tokens at head widths 16-128 to the vector code
+# (AVX-512's, or AVX2's with 8 keys per vector); 70 tokens or a head width of 48 to the scalar loop.
 _ATTENTION_SHAPES = [(3, 32, 256, 4), (2, 64, 128, 2), (2, 32, 32, 2), (2, 17, 128, 2), (2, 40, 64, 1),
                      (2, 33, 256, 2), (3, 1, 64, 1), (2, 70, 128, 2), (2, 5, 96, 2)]
 

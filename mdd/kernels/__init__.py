@@ -2,7 +2,7 @@
 
 - The tanh-approximated GELU, forward, backward and in place (``gelu_tanh.cpp``). Inductor writes
   it with a 1-ULP library exp and an IEEE divide per element; it is the widest elementwise op of
-  every DiT and critic block, and on an AVX-512 CPU the kernel here computes it at well under
+  every DiT and critic block, and on an AVX-512 or AVX2 CPU the kernel here computes it at well under
   inductor's cost, as precisely as the tensor's dtype keeps: a few fp32 ULP from the exact value
   for float32, one bf16 rounding step at most (and usually none) for bfloat16; it flushes its
   denormal tails to zero, which would otherwise cost a microcode assist per vector. Training
@@ -12,8 +12,8 @@
   on AMX tiles where the CPU has them. Inductor runs the same as transposes, two batched matmuls
   and a softmax, each a pass over memory.
 
-Both are opaque ops to torch.compile, used only where they win (x86 with AVX-512) and only under
-torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vector math).
+Both are opaque ops to torch.compile, used only where they win (x86 with AVX-512, or AVX2 and FMA:
+on an AMD Zen 3, 0.96 of a cpu-profile decision, A/B in one process) and only under torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vector math).
 
 The sources are compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 25 s) and
 cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build them (no compiler) keeps
@@ -50,8 +50,10 @@ def cpu_flags() -> frozenset[str]:
 
 
 def worthwhile() -> bool:
-    """The kernels beat inductor's code only with AVX-512 (the scalar fallback is for correctness)."""
-    return platform.machine() in ("x86_64", "AMD64") and {"avx512f", "avx512bw", "avx512dq"} <= cpu_flags()
+    """The kernels beat inductor's code with AVX-512, or AVX2 and FMA (the scalar fallback is for correctness)."""
+    flags = cpu_flags()
+    return platform.machine() in ("x86_64", "AMD64") and (
+        {"avx512f", "avx512bw", "avx512dq"} <= flags or {"avx2", "fma"} <= flags)
 
 
 @functools.lru_cache(maxsize=1)

@@ -8,11 +8,14 @@
 // three ways (fastest first, by what the CPU and the shape allow):
 // - head_amx: both products on AMX tiles, the softmax between them on the vector unit;
 // - head_dp: the same with AVX512-BF16 pairwise dot products;
-// - head_<isa>: fp32 FMAs over the keys transposed and the values widened once;
+// - head_<isa>: fp32 FMAs over the keys transposed and the values widened once, on AVX-512's 16
+//   lanes or AVX2's 8;
 // and head_scalar for anything else. Scores, softmax and sums stay in fp32 (inductor's path rounds
 // the scores to bf16); the bf16 paths round the softmax numerators for the second product, as
 // inductor's rounds its probabilities, and the output once. Measured here, a (plan, head) takes
-// 1.6-1.8 us on AMX and 3.5-3.8 us on either vector path, which is no faster than inductor's.
+// 1.6-1.8 us on AMX and 3.5-3.8 us on either vector path, which is no faster than inductor's. On an
+// AMD Zen 3 (AVX2, fp32, 1 thread), a cpu-profile decision's call (640 tasks) took 7.1 ms against
+// about 12 ms for inductor's transposes, batched matmuls and softmax.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -156,6 +159,115 @@ MDD_AVX512 inline void rank1_updates(__m512 (&acc)[R][W], const float* a, int64_
 MDD_HEAD(MDD_AVX512, false, avx512)
 MDD_HEAD(MDD_AVX512_BF16, true, avx512bf16)
 #undef MDD_HEAD
+
+// AVX2 + FMA (no AVX-512): the fp32 path on 8 lanes and 16 registers. NV vectors of 8 keys, DV of
+// 8 channels; R query rows at a time with R x NV score accumulators, and the second product in
+// chunks of CW output vectors, so that no more than 8 accumulators are live (with their operands
+// that fills the 16 registers, and 8 independent FMAs cover the FMA latency).
+template <int R, int W>
+MDD_AVX2 __attribute__((always_inline)) inline void rank1_updates_avx2(__m256 (&acc)[R][W], const float* a, int64_t a_stride, const float* b,
+                                        int64_t b_stride, int64_t count) {
+  for (int r = 0; r < R; ++r)
+    for (int w = 0; w < W; ++w) acc[r][w] = _mm256_setzero_ps();
+  for (int64_t c = 0; c < count; ++c) {
+    __m256 ac[R];
+#pragma GCC unroll 8
+    for (int r = 0; r < R; ++r) ac[r] = _mm256_broadcast_ss(a + r * a_stride + c);
+#pragma GCC unroll 16
+    for (int w = 0; w < W; ++w) {
+      const __m256 row = _mm256_loadu_ps(b + c * b_stride + 8 * w);
+#pragma GCC unroll 8
+      for (int r = 0; r < R; ++r) acc[r][w] = _mm256_fmadd_ps(ac[r], row, acc[r][w]);
+    }
+  }
+}
+
+// b[l][c] <- b[c][l]: the 8 x 8 transpose in registers (unpack pairs, then quads, then 128-bit halves).
+MDD_AVX2 __attribute__((always_inline)) inline void transpose8x8(__m256 (&b)[8]) {
+  __m256 t[8], q[8];
+  for (int i = 0; i < 4; ++i) {
+    t[2 * i] = _mm256_unpacklo_ps(b[2 * i], b[2 * i + 1]);
+    t[2 * i + 1] = _mm256_unpackhi_ps(b[2 * i], b[2 * i + 1]);
+  }
+  for (int i = 0; i < 2; ++i) {
+    q[4 * i] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0x44);
+    q[4 * i + 1] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0xEE);
+    q[4 * i + 2] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0x44);
+    q[4 * i + 3] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0xEE);
+  }
+  for (int i = 0; i < 4; ++i) {
+    b[i] = _mm256_permute2f128_ps(q[i], q[i + 4], 0x20);
+    b[i + 4] = _mm256_permute2f128_ps(q[i], q[i + 4], 0x31);
+  }
+}
+
+// As softmax_numerators: `valid` marks the last vector's real keys (all lanes of the others are).
+template <int NV>
+MDD_AVX2 __attribute__((always_inline)) inline float softmax_numerators_avx2(__m256 (&s)[NV], __m256 valid) {
+  const __m256 ninf = _mm256_set1_ps(-std::numeric_limits<float>::infinity());
+  s[NV - 1] = _mm256_blendv_ps(ninf, s[NV - 1], valid);
+  __m256 top = s[NV - 1];
+  for (int w = 0; w + 1 < NV; ++w) top = _mm256_max_ps(top, s[w]);
+  const __m256 m = _mm256_set1_ps(reduce_max8(top));
+  __m256 sum = _mm256_setzero_ps();
+  for (int w = 0; w < NV; ++w) {
+    s[w] = exp_neg_avx2(_mm256_sub_ps(m, s[w]));
+    if (w + 1 == NV) s[w] = _mm256_and_ps(s[w], valid);
+    sum = _mm256_add_ps(sum, s[w]);
+  }
+  return 1.0f / reduce_add8(sum);
+}
+
+template <int NV, int DV, int R, typename T>
+MDD_AVX2 void rows_avx2(const T* qkv, T* out, const Shape& sh, int64_t h, int64_t i0, const float* kt,
+                        const float* vf, float* p) {
+  constexpr int64_t kNP = 8 * NV, kDh = 8 * DV, kW = kNP > kDh ? kNP : kDh;
+  constexpr int CW = DV * R <= 8 ? DV : 8 / R;
+  static_assert(DV % CW == 0, "channel chunks tile the head");
+  const int64_t row = 3 * sh.d;
+  const int tail = sh.n % 8 == 0 ? 8 : static_cast<int>(sh.n % 8);
+  const __m256 valid = _mm256_cmp_ps(_mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_ps(static_cast<float>(tail)), _CMP_LT_OQ);
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < DV; ++u)
+      _mm256_storeu_ps(p + r * kW + 8 * u, _mm256_mul_ps(load8(qkv + (i0 + r) * row + h * kDh + 8 * u), _mm256_set1_ps(sh.scale)));
+  float inv[R];
+  {
+    __m256 s[R][NV];
+    rank1_updates_avx2<R, NV>(s, p, kW, kt, kNP, kDh);
+    for (int r = 0; r < R; ++r) {
+      inv[r] = softmax_numerators_avx2<NV>(s[r], valid);
+      for (int w = 0; w < NV; ++w) _mm256_storeu_ps(p + r * kW + 8 * w, s[r][w]);
+    }
+  }
+  for (int u0 = 0; u0 < DV; u0 += CW) {
+    __m256 acc[R][CW];
+    rank1_updates_avx2<R, CW>(acc, p, kW, vf + 8 * u0, kDh, sh.n);
+    for (int r = 0; r < R; ++r)
+      for (int u = 0; u < CW; ++u)
+        store8(out + (i0 + r) * sh.d + h * kDh + 8 * (u0 + u), _mm256_mul_ps(acc[r][u], _mm256_set1_ps(inv[r])));
+  }
+}
+
+// Scratch as head_avx512's, at 8-key granularity: kt (dh x 8 NV), vf (n x dh), p (R rows of kW).
+template <int NV, int DV, typename T>
+MDD_AVX2 void head_avx2(const T* qkv, T* out, const Shape& sh, int64_t h, float* kt, float* vf, float* p) {
+  constexpr int64_t kNP = 8 * NV, kDh = 8 * DV;
+  constexpr int kRows = NV >= 4 ? (NV >= 8 ? 1 : 2) : 4;
+  const int64_t n = sh.n, row = 3 * sh.d;
+  for (int64_t j0 = 0; j0 < kNP; j0 += 8)  // 8 keys x 8 channels at a time, zero rows past the last key
+    for (int u = 0; u < DV; ++u) {
+      __m256 block[8];
+      for (int l = 0; l < 8; ++l)
+        block[l] = j0 + l < n ? load8(qkv + (j0 + l) * row + sh.d + h * kDh + 8 * u) : _mm256_setzero_ps();
+      transpose8x8(block);
+      for (int l = 0; l < 8; ++l) _mm256_storeu_ps(kt + (8 * u + l) * kNP + j0, block[l]);
+    }
+  for (int64_t j = 0; j < n; ++j)
+    for (int u = 0; u < DV; ++u) _mm256_storeu_ps(vf + j * kDh + 8 * u, load8(qkv + j * row + 2 * sh.d + h * kDh + 8 * u));
+  int64_t i = 0;
+  for (; i + kRows <= n; i += kRows) rows_avx2<NV, DV, kRows>(qkv, out, sh, h, i, kt, vf, p);
+  for (; i < n; ++i) rows_avx2<NV, DV, 1>(qkv, out, sh, h, i, kt, vf, p);
+}
 
 // bfloat16 inputs on CPUs with AVX512-BF16: the same task with pairwise bf16 dot products
 // (vdpbf16ps, fp32 accumulation), half the multiply-adds of the fp32 path. Both products pair up
@@ -354,11 +466,38 @@ HeadFn pick_keys(int64_t n) {
   }
 }
 
-// The vector path for this shape, or null: up to 64 tokens, head widths 16, 32, 64 or 128; AMX for
-// bf16 at 32 or 64 tokens and head widths of 32, 64 or 128.
+// AVX2's shapes are the same: up to 64 tokens (8 NV), head widths 16 to 128 (8 DV).
+template <int DV, typename T>
+HeadFn pick_keys_avx2(int64_t n) {
+  switch ((n + 7) / 8) {
+#define MDD_CASE(NV)                                                                          \
+  case NV:                                                                                    \
+    return [](const void* a, void* o, const Shape& sh, int64_t h, float* kt, float* vf, float* p) { \
+      head_avx2<NV, DV>(static_cast<const T*>(a), static_cast<T*>(o), sh, h, kt, vf, p);      \
+    };
+    MDD_CASE(1) MDD_CASE(2) MDD_CASE(3) MDD_CASE(4) MDD_CASE(5) MDD_CASE(6) MDD_CASE(7) MDD_CASE(8)
+#undef MDD_CASE
+    default: return nullptr;
+  }
+}
+
+template <typename T>
+HeadFn pick_avx2(const Shape& sh) {
+  switch (sh.dh) {
+    case 16: return pick_keys_avx2<2, T>(sh.n);
+    case 32: return pick_keys_avx2<4, T>(sh.n);
+    case 64: return pick_keys_avx2<8, T>(sh.n);
+    case 128: return pick_keys_avx2<16, T>(sh.n);
+    default: return nullptr;
+  }
+}
+
+// The vector path for this shape, or null: up to 64 tokens, head widths 16, 32, 64 or 128; on AVX2 or
+// AVX-512, AMX for bf16 at 32 or 64 tokens and head widths of 32, 64 or 128.
 template <typename T>
 HeadFn pick(const Shape& sh) {
   if (isa() == Isa::kScalar) return nullptr;
+  if (isa() == Isa::kAvx2) return pick_avx2<T>(sh);
   switch (sh.dh) {
     case 16: return pick_keys<1, T>(sh.n);
     case 32: return pick_keys<2, T>(sh.n);

@@ -9,7 +9,8 @@
 // - bfloat16: 2^f to degree 3 and the bare 14-bit reciprocal, about 1.4e-4 relative before the
 //   result is rounded to bf16's 8 bits (whose rounding step is 2^-8 relative): half the
 //   instructions. The derivative's s (1 - s) is e s^2 there, which does not cancel where s -> 1.
-// Any other CPU gets the scalar loop.
+// CPUs with AVX2 and FMA but no AVX-512 get the fp32-grade math on 8 lanes for either dtype; any
+// other CPU gets the scalar loop.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -125,6 +126,39 @@ MDD_AVX512 inline __m512 backward_vec(__m512 g, __m512 x) {
 MDD_RANGES(MDD_AVX512, false, avx512)
 MDD_RANGES(MDD_AVX512_BF16, true, avx512bf16)
 #undef MDD_RANGES
+
+// AVX2 + FMA, 8 lanes, fp32 grade for either dtype: the same exp, and an IEEE divide (on these
+// CPUs far faster than the memory the kernel streams), so within 4 fp32 ULP as the AVX-512 path.
+MDD_AVX2 inline __m256 sigmoid_avx2(__m256 u) {
+  return _mm256_div_ps(_mm256_set1_ps(1.0f), _mm256_add_ps(_mm256_set1_ps(1.0f), exp_neg_avx2(u)));
+}
+
+MDD_AVX2 inline __m256 inner_avx2(__m256 x, __m256 x2) {
+  return _mm256_mul_ps(_mm256_set1_ps(kTwoC), _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(kA), x2), x, x));
+}
+
+template <typename T>
+MDD_AVX2 int64_t forward_range_avx2(const T* x, T* y, int64_t n) {
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8) {
+    __m256 v = load8(x + i);
+    store8(y + i, _mm256_mul_ps(v, sigmoid_avx2(inner_avx2(v, _mm256_mul_ps(v, v)))));
+  }
+  return i;
+}
+
+template <typename T>
+MDD_AVX2 int64_t backward_range_avx2(const T* g, const T* x, T* out, int64_t n) {
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8) {
+    __m256 v = load8(x + i), x2 = _mm256_mul_ps(v, v);
+    __m256 s = sigmoid_avx2(inner_avx2(v, x2));
+    __m256 du = _mm256_mul_ps(_mm256_set1_ps(kTwoC), _mm256_fmadd_ps(_mm256_set1_ps(3.0f * kA), x2, _mm256_set1_ps(1.0f)));
+    __m256 ds = _mm256_mul_ps(s, _mm256_sub_ps(_mm256_set1_ps(1.0f), s));
+    store8(out + i, _mm256_mul_ps(load8(g + i), _mm256_fmadd_ps(_mm256_mul_ps(v, ds), du, s)));
+  }
+  return i;
+}
 #endif
 
 template <typename T>
@@ -135,6 +169,7 @@ void forward_range(const T* x, T* y, int64_t n) {
   switch (isa()) {
     case Isa::kAvx512Bf16: i = forward_range_avx512bf16(x, y, n); break;
     case Isa::kAvx512: i = forward_range_avx512(x, y, n); break;
+    case Isa::kAvx2: i = forward_range_avx2(x, y, n); break;
     case Isa::kScalar: break;
   }
 #endif
@@ -149,6 +184,7 @@ void backward_range(const T* g, const T* x, T* out, int64_t n) {
   switch (isa()) {
     case Isa::kAvx512Bf16: i = backward_range_avx512bf16(g, x, out, n); break;
     case Isa::kAvx512: i = backward_range_avx512(g, x, out, n); break;
+    case Isa::kAvx2: i = backward_range_avx2(g, x, out, n); break;
     case Isa::kScalar: break;
   }
 #endif

@@ -1,5 +1,5 @@
-// Vector math shared by mdd's CPU kernels: AVX-512 exp, bfloat16 loads and stores, ISA dispatch,
-// and a guard that flushes denormals while a kernel runs.
+// Vector math shared by mdd's CPU kernels: AVX-512 and AVX2 exp, bfloat16 loads and stores, ISA
+// dispatch, and a guard that flushes denormals while a kernel runs.
 
 #pragma once
 
@@ -68,14 +68,70 @@ MDD_AVX512 inline void store(float* p, __m512 v) { _mm512_storeu_ps(p, v); }
 template <bool kBF16Unit>
 MDD_AVX512_BF16 inline void store(c10::BFloat16* p, __m512 v) { store_bf16<kBF16Unit>(p, v); }
 
-enum class Isa { kScalar, kAvx512, kAvx512Bf16 };
+// The same exp(-u) on 8 lanes for CPUs with AVX2 and FMA but no AVX-512 (AMD Zen 1-3, Intel
+// before Skylake-SP). Without scalef, 2^n is built in the exponent field, so -u is clamped to
+// [-87, 88] (n within [-126, 127]): below -87 the result is about 1.6e-38 instead of 0, which
+// callers that need an exact 0 (masked keys) mask away.
+#define MDD_AVX2 __attribute__((target("avx2,fma")))
+
+MDD_AVX2 inline __m256 exp_neg_avx2(__m256 u) {
+  __m256 v = _mm256_max_ps(_mm256_min_ps(_mm256_sub_ps(_mm256_setzero_ps(), u), _mm256_set1_ps(88.0f)),
+                           _mm256_set1_ps(-87.0f));
+  __m256 n = _mm256_round_ps(_mm256_mul_ps(v, _mm256_set1_ps(1.44269504088896341f)),
+                             _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), v);
+  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
+  __m256 r2 = _mm256_mul_ps(r, r);
+  __m256 p01 = _mm256_add_ps(_mm256_set1_ps(1.0f), r);
+  __m256 p23 = _mm256_fmadd_ps(_mm256_set1_ps(1.0f / 6), r, _mm256_set1_ps(0.5f));
+  __m256 p45 = _mm256_fmadd_ps(_mm256_set1_ps(1.0f / 120), r, _mm256_set1_ps(1.0f / 24));
+  __m256 p46 = _mm256_fmadd_ps(_mm256_set1_ps(1.0f / 720), r2, p45);
+  __m256 p = _mm256_fmadd_ps(_mm256_fmadd_ps(p46, r2, p23), r2, p01);
+  __m256i two_n = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(p, _mm256_castsi256_ps(two_n));
+}
+
+MDD_AVX2 inline __m256 load8(const float* p) { return _mm256_loadu_ps(p); }
+
+MDD_AVX2 inline __m256 load8(const c10::BFloat16* p) {
+  __m128i h = _mm_loadu_si128(reinterpret_cast<const __m128i*>(p));
+  return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(h), 16));
+}
+
+MDD_AVX2 inline void store8(float* p, __m256 v) { _mm256_storeu_ps(p, v); }
+
+// Round to nearest even, NaN to a quiet NaN, as store_bf16<false>.
+MDD_AVX2 inline void store8(c10::BFloat16* p, __m256 v) {
+  __m256i bits = _mm256_castps_si256(v);
+  __m256i lsb = _mm256_and_si256(_mm256_srli_epi32(bits, 16), _mm256_set1_epi32(1));
+  __m256i rounded = _mm256_srli_epi32(_mm256_add_epi32(bits, _mm256_add_epi32(lsb, _mm256_set1_epi32(0x7FFF))), 16);
+  __m256i nan = _mm256_castps_si256(_mm256_cmp_ps(v, v, _CMP_UNORD_Q));
+  rounded = _mm256_blendv_epi8(rounded, _mm256_set1_epi32(0x7FC0), nan);
+  __m256i packed = _mm256_permute4x64_epi64(_mm256_packus_epi32(rounded, rounded), 0x08);  // lanes 0, 2
+  _mm_storeu_si128(reinterpret_cast<__m128i*>(p), _mm256_castsi256_si128(packed));
+}
+
+MDD_AVX2 inline float reduce_max8(__m256 v) {
+  __m128 m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+  return _mm_cvtss_f32(_mm_max_ss(m, _mm_movehdup_ps(m)));
+}
+
+MDD_AVX2 inline float reduce_add8(__m256 v) {
+  __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+  return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
+}
+
+enum class Isa { kScalar, kAvx2, kAvx512, kAvx512Bf16 };
 
 inline Isa isa() {
   static const Isa best = [] {
-    if (!(__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-          __builtin_cpu_supports("avx512dq")))
-      return Isa::kScalar;
-    return __builtin_cpu_supports("avx512bf16") ? Isa::kAvx512Bf16 : Isa::kAvx512;
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+        __builtin_cpu_supports("avx512dq"))
+      return __builtin_cpu_supports("avx512bf16") ? Isa::kAvx512Bf16 : Isa::kAvx512;
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return Isa::kAvx2;
+    return Isa::kScalar;
   }();
   return best;
 }

@@ -123,7 +123,7 @@ def _inference_kernel(x: torch.Tensor) -> bool:
 class TanhGELU(nn.Module):
     """GELU, tanh approximation (DV's), the widest activation of every block.
 
-    Eager, it is ``F.gelu``. Compiled on an AVX-512 CPU it is mdd's own kernel (mdd.kernels),
+    Eager, it is ``F.gelu``. Compiled on an AVX-512 or AVX2 CPU it is mdd's own kernel (mdd.kernels),
     forward and backward; with ``inplace`` (like nn.ReLU's, a permission to overwrite the input,
     which the block's matmul output allows) inference graphs run it in place, where its fresh
     output buffer would cost more than its faster arithmetic saves. Elsewhere it is
