@@ -17,7 +17,7 @@ from typing import Callable
 import torch
 import torch.nn as nn
 
-from mdd import kernels
+from mdd import cpu_gemm, kernels
 from mdd.config import PRECISIONS
 from mdd.errors import ConfigError
 
@@ -114,8 +114,9 @@ class Compiled:
     """
 
     def __init__(self, module: nn.Module, enabled: bool, device: str | torch.device, inference: bool = False,
-                 autotune: bool = True):
+                 autotune: bool = True, gemm: str = "timed"):
         self.module = module
+        self.gemm = "mkl"  # inductor's own packing; frozen CPU graphs take ``gemm`` (mdd.cpu_gemm)
         self.compiled: Callable | None = None
         self.config: dict = {}  # inductor options patched around each call
         self.options: dict = {}  # inductor options given to torch.compile
@@ -133,6 +134,8 @@ class Compiled:
                 # the C++ wrapper, which calls the graph's kernels without a Python frame per call
                 # (2-5% off a decision here, A/B in one process, for seconds more of compiling).
                 self.config = {"freezing": True}
+                if cpu_gemm.install():  # with autotuning, inductor's autotuner picks among its own choices
+                    self.gemm = "mkl" if gemm == "timed" and autotune else gemm
                 if autotune:
                     self.config.update({"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
                                         "max_autotune_report_choices_stats": False, "cpp_wrapper": True})
@@ -157,7 +160,7 @@ class Compiled:
     def __call__(self, *args):
         while self.compiled is not None:
             try:
-                with _inductor_config(self.config):
+                with _inductor_config(self.config), cpu_gemm.library(self.gemm):
                     return self.compiled(*args)
             except Exception as exc:
                 if not self.recover(exc):

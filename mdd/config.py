@@ -15,6 +15,7 @@ from typing import Any, get_type_hints
 from mdd.errors import ConfigError
 
 PRECISIONS = ("auto", "fp32", "bf16")
+GEMM_LIBRARIES = ("timed", "mkl", "onednn")  # plan.gemm (mdd.cpu_gemm)
 SOLVERS = ("ddim", "dpm++2m")
 TIME_EMBEDDINGS = ("dv", "index", "offset")
 
@@ -95,6 +96,7 @@ class PlanConfig:
     precision: str = "auto"  # as train.precision; checkpoints are fp32 and evaluate in either
     compile: bool = True  # torch.compile the eval networks with frozen weights
     autotune: bool = True  # CPU: autotune inductor's GEMM templates, C++ wrapper (faster decisions, longer compile)
+    gemm: str = "timed"  # CPU fp32 frozen Linears: "timed" (MKL or oneDNN, faster per shape), "mkl", "onednn"
     keep_freed_memory: bool = True  # as train.keep_freed_memory, for an evaluating process
 
 
@@ -288,7 +290,7 @@ def _check(cfg: Config) -> None:
         if d % 32:
             raise ConfigError(f"config value {key}={d} must be a multiple of 32 (heads = d_model/64)")
     choices = {"train.precision": (cfg.train.precision, PRECISIONS), "plan.precision": (cfg.plan.precision, PRECISIONS),
-               "plan.solver": (cfg.plan.solver, SOLVERS), "critic.lr_schedule": (cfg.critic.lr_schedule, ("constant", "cosine"))}
+               "plan.solver": (cfg.plan.solver, SOLVERS), "plan.gemm": (cfg.plan.gemm, GEMM_LIBRARIES), "critic.lr_schedule": (cfg.critic.lr_schedule, ("constant", "cosine"))}
     for key, (value, allowed) in choices.items():
         if value not in allowed:
             raise ConfigError(f"config value {key}={value!r}: use one of {', '.join(allowed)}")

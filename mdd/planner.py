@@ -40,7 +40,8 @@ class MCSSPlanner:
         for model in nets:
             model.eval()
         self.denoiser, self.critic, self.invdyn = (
-            accel.Compiled(m, cfg.compile, self.device, inference=True, autotune=cfg.autotune) for m in nets)
+            accel.Compiled(m, cfg.compile, self.device, inference=True, autotune=cfg.autotune, gemm=cfg.gemm)
+            for m in nets)
         self.batch = 0
 
     @torch.no_grad()

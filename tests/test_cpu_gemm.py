@@ -1,0 +1,82 @@
+"""plan.gemm: which library runs the fp32 Linears of frozen CPU inference graphs (mdd.cpu_gemm)."""
+
+import pytest
+import torch
+import torch.nn as nn
+from torch._inductor.utils import run_and_get_code
+
+from mdd import accel, cpu_gemm
+from mdd.config import resolve
+from mdd.errors import ConfigError
+
+needs_wrapping = pytest.mark.skipif(not cpu_gemm.install(), reason="this torch's inductor packs weights differently")
+
+
+def _libraries_in_graph(gemm: str, autotune: bool = False, tokens: int = 64) -> tuple[set[str], torch.Tensor]:
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(32, 96), nn.ReLU(), nn.Linear(96, 32)).eval()
+    x = torch.randn(tokens, 32)
+    compiled = accel.Compiled(net, True, "cpu", inference=True, autotune=autotune, gemm=gemm)
+    with torch.no_grad():
+        out, code = run_and_get_code(lambda: compiled(x))
+        torch.testing.assert_close(out, net(x), atol=1e-5, rtol=1e-5)
+    src = "\n".join(code)
+    return {name for name, op in (("mkl", "mkl_linear"), ("onednn", "_linear_pointwise")) if op in src}, out
+
+
+@needs_wrapping
+def test_each_choice_packs_the_frozen_linears_for_its_library_and_computes_the_same():
+    assert _libraries_in_graph("mkl")[0] == {"mkl"}
+    assert _libraries_in_graph("onednn")[0] == {"onednn"}
+
+
+@needs_wrapping
+def test_timed_packs_each_shape_for_the_library_measured_faster(monkeypatch):
+    # the first Linear (64 x 32 -> 96) times faster on oneDNN, the second (64 x 96 -> 32) on MKL
+    def fake_times(m, k, n):
+        return {"mkl": 1.0, "onednn": 0.5} if (k, n) == (32, 96) else {"mkl": 1.0, "onednn": 0.99}
+
+    monkeypatch.setattr(cpu_gemm, "_time_libraries", fake_times)
+    monkeypatch.setattr(cpu_gemm, "chosen", {})
+    assert _libraries_in_graph("timed")[0] == {"mkl", "onednn"}
+    threads = torch.get_num_threads()
+    assert cpu_gemm.chosen == {(64, 32, 96, threads): "onednn", (64, 96, 32, threads): "mkl"}
+
+
+def test_a_library_must_be_clearly_faster_and_each_shape_is_timed_once(monkeypatch):
+    calls = []
+
+    def fake_times(m, k, n):
+        calls.append((m, k, n))
+        return {"mkl": 1.0, "onednn": 0.98 if m == 8 else 0.9}  # 2% is within the margin, 10% is not
+
+    monkeypatch.setattr(cpu_gemm, "_time_libraries", fake_times)
+    monkeypatch.setattr(cpu_gemm, "chosen", {})
+    assert cpu_gemm.faster_library(8, 4, 4, threads=1) == "mkl"
+    assert cpu_gemm.faster_library(16, 4, 4, threads=1) == "onednn"
+    assert cpu_gemm.faster_library(16, 4, 4, threads=1) == "onednn"
+    assert cpu_gemm.faster_library(16, 4, 4, threads=2) == "onednn"  # another thread count is timed again
+    assert calls == [(8, 4, 4), (16, 4, 4), (16, 4, 4)]
+
+
+def test_timing_measures_both_libraries_on_real_tensors():
+    times = cpu_gemm._time_libraries(16, 8, 12, rounds=2)
+    assert set(times) == {"mkl", "onednn"} and all(t > 0 for t in times.values())
+
+
+@needs_wrapping
+def test_with_autotuning_timed_leaves_the_choice_to_inductor(monkeypatch):
+    def never(*args):
+        raise AssertionError("timed while inductor autotunes")
+
+    monkeypatch.setattr(cpu_gemm, "_time_libraries", never)
+    monkeypatch.setattr(cpu_gemm, "chosen", {})
+    net = nn.Linear(8, 8).eval()
+    assert accel.Compiled(net, True, "cpu", inference=True, autotune=True, gemm="timed").gemm == "mkl"
+    assert accel.Compiled(net, True, "cpu", inference=True, autotune=True, gemm="onednn").gemm == "onednn"
+    assert accel.Compiled(net, True, "cpu", inference=False, gemm="onednn").gemm == "mkl"  # training: no packing
+
+
+def test_an_unknown_library_is_a_config_error():
+    with pytest.raises(ConfigError, match="plan.gemm='blas': use one of timed, mkl, onednn"):
+        resolve("smoke", overrides={"plan.gemm": "blas"})
