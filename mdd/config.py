@@ -290,7 +290,8 @@ def _check(cfg: Config) -> None:
         if d % 32:
             raise ConfigError(f"config value {key}={d} must be a multiple of 32 (heads = d_model/64)")
     choices = {"train.precision": (cfg.train.precision, PRECISIONS), "plan.precision": (cfg.plan.precision, PRECISIONS),
-               "plan.solver": (cfg.plan.solver, SOLVERS), "plan.gemm": (cfg.plan.gemm, GEMM_LIBRARIES), "critic.lr_schedule": (cfg.critic.lr_schedule, ("constant", "cosine"))}
+               "plan.solver": (cfg.plan.solver, SOLVERS), "plan.gemm": (cfg.plan.gemm, GEMM_LIBRARIES),
+               "critic.lr_schedule": (cfg.critic.lr_schedule, ("constant", "cosine"))}
     for key, (value, allowed) in choices.items():
         if value not in allowed:
             raise ConfigError(f"config value {key}={value!r}: use one of {', '.join(allowed)}")

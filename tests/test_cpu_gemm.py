@@ -12,22 +12,23 @@ from mdd.errors import ConfigError
 needs_wrapping = pytest.mark.skipif(not cpu_gemm.install(), reason="this torch's inductor packs weights differently")
 
 
-def _libraries_in_graph(gemm: str, autotune: bool = False, tokens: int = 64) -> tuple[set[str], torch.Tensor]:
+def _libraries_in_graph(gemm: str) -> set[str]:
+    """The libraries a frozen graph of two Linears (64 tokens) calls, after checking its output against eager."""
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(32, 96), nn.ReLU(), nn.Linear(96, 32)).eval()
-    x = torch.randn(tokens, 32)
-    compiled = accel.Compiled(net, True, "cpu", inference=True, autotune=autotune, gemm=gemm)
+    x = torch.randn(64, 32)
+    compiled = accel.Compiled(net, True, "cpu", inference=True, autotune=False, gemm=gemm)
     with torch.no_grad():
         out, code = run_and_get_code(lambda: compiled(x))
         torch.testing.assert_close(out, net(x), atol=1e-5, rtol=1e-5)
     src = "\n".join(code)
-    return {name for name, op in (("mkl", "mkl_linear"), ("onednn", "_linear_pointwise")) if op in src}, out
+    return {name for name, op in (("mkl", "mkl_linear"), ("onednn", "_linear_pointwise")) if op in src}
 
 
 @needs_wrapping
 def test_each_choice_packs_the_frozen_linears_for_its_library_and_computes_the_same():
-    assert _libraries_in_graph("mkl")[0] == {"mkl"}
-    assert _libraries_in_graph("onednn")[0] == {"onednn"}
+    assert _libraries_in_graph("mkl") == {"mkl"}
+    assert _libraries_in_graph("onednn") == {"onednn"}
 
 
 @needs_wrapping
@@ -38,7 +39,7 @@ def test_timed_packs_each_shape_for_the_library_measured_faster(monkeypatch):
 
     monkeypatch.setattr(cpu_gemm, "_time_libraries", fake_times)
     monkeypatch.setattr(cpu_gemm, "chosen", {})
-    assert _libraries_in_graph("timed")[0] == {"mkl", "onednn"}
+    assert _libraries_in_graph("timed") == {"mkl", "onednn"}
     threads = torch.get_num_threads()
     assert cpu_gemm.chosen == {(64, 32, 96, threads): "onednn", (64, 96, 32, threads): "mkl"}
 

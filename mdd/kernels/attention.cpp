@@ -456,7 +456,12 @@ HeadFn pick_vector(int64_t n) {
 }
 
 template <int DV, typename T>
+HeadFn pick_keys_avx2(int64_t n);
+
+// DV vectors of 16 channels; AVX2 takes the same shapes in vectors of 8.
+template <int DV, typename T>
 HeadFn pick_keys(int64_t n) {
+  if (isa() == Isa::kAvx2) return pick_keys_avx2<2 * DV, T>(n);
   switch ((n + 15) / 16) {
     case 1: return pick_vector<1, DV, T>(n);
     case 2: return pick_vector<2, DV, T>(n);
@@ -466,7 +471,7 @@ HeadFn pick_keys(int64_t n) {
   }
 }
 
-// AVX2's shapes are the same: up to 64 tokens (8 NV), head widths 16 to 128 (8 DV).
+// Up to 64 tokens in NV vectors of 8 keys.
 template <int DV, typename T>
 HeadFn pick_keys_avx2(int64_t n) {
   switch ((n + 7) / 8) {
@@ -481,23 +486,11 @@ HeadFn pick_keys_avx2(int64_t n) {
   }
 }
 
-template <typename T>
-HeadFn pick_avx2(const Shape& sh) {
-  switch (sh.dh) {
-    case 16: return pick_keys_avx2<2, T>(sh.n);
-    case 32: return pick_keys_avx2<4, T>(sh.n);
-    case 64: return pick_keys_avx2<8, T>(sh.n);
-    case 128: return pick_keys_avx2<16, T>(sh.n);
-    default: return nullptr;
-  }
-}
-
 // The vector path for this shape, or null: up to 64 tokens, head widths 16, 32, 64 or 128; on AVX2 or
 // AVX-512, AMX for bf16 at 32 or 64 tokens and head widths of 32, 64 or 128.
 template <typename T>
 HeadFn pick(const Shape& sh) {
   if (isa() == Isa::kScalar) return nullptr;
-  if (isa() == Isa::kAvx2) return pick_avx2<T>(sh);
   switch (sh.dh) {
     case 16: return pick_keys<1, T>(sh.n);
     case 32: return pick_keys<2, T>(sh.n);

@@ -18,20 +18,26 @@ namespace mdd_simd {
 #define MDD_AVX512 __attribute__((target("avx512f,avx512bw,avx512dq")))
 #define MDD_AVX512_BF16 __attribute__((target("avx512f,avx512bw,avx512dq,avx512bf16")))
 
-// exp(-u) = 2^n exp(r), n = round(-u / ln 2), r = -u - n ln 2 (ln 2 in two parts), |r| <= ln(2) / 2.
+// exp(-u) = 2^n exp(r), n = round(-u / ln 2), r = -u - n ln 2 (ln 2 in two parts), |r| <= ln(2) / 2,
+// exp(r) by Taylor to r^6, within 2e-7 relative on |r| <= 0.35, evaluated in Estrin's scheme (a
+// short dependency chain). The constants are shared by the AVX-512 and AVX2 versions.
+namespace exp_consts {
+constexpr float kLog2e = 1.44269504088896341f, kLn2Hi = 0.693359375f, kLn2Lo = -2.12194440e-4f;
+constexpr float kC2 = 0.5f, kC3 = 1.0f / 6, kC4 = 1.0f / 24, kC5 = 1.0f / 120, kC6 = 1.0f / 720;
+}  // namespace exp_consts
+
 // -u is clamped at 88 so that 1 + exp(-u) stays finite; below -88 the result is 0 (scalef).
 MDD_AVX512 inline __m512 exp_neg_avx512(__m512 u) {
+  using namespace exp_consts;
   __m512 v = _mm512_min_ps(_mm512_sub_ps(_mm512_setzero_ps(), u), _mm512_set1_ps(88.0f));
-  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(v, _mm512_set1_ps(1.44269504088896341f)),
-                                  _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), v);
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-  // Taylor to r^6, within 2e-7 relative on |r| <= 0.35, evaluated in Estrin's scheme (a short dependency chain)
+  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(v, _mm512_set1_ps(kLog2e)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(kLn2Hi), v);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(kLn2Lo), r);
   __m512 r2 = _mm512_mul_ps(r, r);
   __m512 p01 = _mm512_add_ps(_mm512_set1_ps(1.0f), r);
-  __m512 p23 = _mm512_fmadd_ps(_mm512_set1_ps(1.0f / 6), r, _mm512_set1_ps(0.5f));
-  __m512 p45 = _mm512_fmadd_ps(_mm512_set1_ps(1.0f / 120), r, _mm512_set1_ps(1.0f / 24));
-  __m512 p46 = _mm512_fmadd_ps(_mm512_set1_ps(1.0f / 720), r2, p45);
+  __m512 p23 = _mm512_fmadd_ps(_mm512_set1_ps(kC3), r, _mm512_set1_ps(kC2));
+  __m512 p45 = _mm512_fmadd_ps(_mm512_set1_ps(kC5), r, _mm512_set1_ps(kC4));
+  __m512 p46 = _mm512_fmadd_ps(_mm512_set1_ps(kC6), r2, p45);
   __m512 p = _mm512_fmadd_ps(_mm512_fmadd_ps(p46, r2, p23), r2, p01);
   return _mm512_scalef_ps(p, n);
 }
@@ -75,17 +81,17 @@ MDD_AVX512_BF16 inline void store(c10::BFloat16* p, __m512 v) { store_bf16<kBF16
 #define MDD_AVX2 __attribute__((target("avx2,fma")))
 
 MDD_AVX2 inline __m256 exp_neg_avx2(__m256 u) {
+  using namespace exp_consts;
   __m256 v = _mm256_max_ps(_mm256_min_ps(_mm256_sub_ps(_mm256_setzero_ps(), u), _mm256_set1_ps(88.0f)),
                            _mm256_set1_ps(-87.0f));
-  __m256 n = _mm256_round_ps(_mm256_mul_ps(v, _mm256_set1_ps(1.44269504088896341f)),
-                             _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), v);
-  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
+  __m256 n = _mm256_round_ps(_mm256_mul_ps(v, _mm256_set1_ps(kLog2e)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(kLn2Hi), v);
+  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(kLn2Lo), r);
   __m256 r2 = _mm256_mul_ps(r, r);
   __m256 p01 = _mm256_add_ps(_mm256_set1_ps(1.0f), r);
-  __m256 p23 = _mm256_fmadd_ps(_mm256_set1_ps(1.0f / 6), r, _mm256_set1_ps(0.5f));
-  __m256 p45 = _mm256_fmadd_ps(_mm256_set1_ps(1.0f / 120), r, _mm256_set1_ps(1.0f / 24));
-  __m256 p46 = _mm256_fmadd_ps(_mm256_set1_ps(1.0f / 720), r2, p45);
+  __m256 p23 = _mm256_fmadd_ps(_mm256_set1_ps(kC3), r, _mm256_set1_ps(kC2));
+  __m256 p45 = _mm256_fmadd_ps(_mm256_set1_ps(kC5), r, _mm256_set1_ps(kC4));
+  __m256 p46 = _mm256_fmadd_ps(_mm256_set1_ps(kC6), r2, p45);
   __m256 p = _mm256_fmadd_ps(_mm256_fmadd_ps(p46, r2, p23), r2, p01);
   __m256i two_n = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
   return _mm256_mul_ps(p, _mm256_castsi256_ps(two_n));
