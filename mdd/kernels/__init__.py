@@ -13,7 +13,8 @@
   and a softmax, each a pass over memory.
 
 Both are opaque ops to torch.compile, used only where they win (x86 with AVX-512, or AVX2 and FMA:
-on an AMD Zen 3, 0.96 of a cpu-profile decision, A/B in one process) and only under torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vector math).
+on an AMD Zen 3, 0.96 of a cpu-profile decision, A/B in one process) and only under
+torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vector math).
 
 The sources are compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 25 s) and
 cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build them (no compiler) keeps
