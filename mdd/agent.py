@@ -14,15 +14,16 @@ class Agent:
     def __init__(self, cfg: Config, schedule: Schedule, obs_dim: int, act_dim: int, device: str = "cpu"):
         self.cfg, self.schedule = cfg, schedule
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        offsets = torch.as_tensor(schedule.offsets)
         p, c, i = cfg.planner, cfg.critic, cfg.invdyn
-        self.planner = DiTPlanner(obs_dim, offsets, p.d_model, p.depth, p.cond_dim, p.time_embedding).to(device)
-        self.critic = HorizonCritic(obs_dim, offsets, c.d_model, c.depth, p.time_embedding).to(device)
-        self.invdyn = InverseDynamicsMLP(act_dim, 2 * obs_dim, i.hidden, i.layers, i.emb_dim).to(device)
-        self.planner_ema = EMA(self.planner, p.ema)
-        self.invdyn_ema = EMA(self.invdyn, i.ema)
-        self.sde = VPSDE()
-        self.ddpm = DDPM(i.steps)
+        with torch.device(device):  # every parameter and buffer is made where it runs
+            offsets = torch.as_tensor(schedule.offsets)
+            self.planner = DiTPlanner(obs_dim, offsets, p.d_model, p.depth, p.cond_dim, p.time_embedding)
+            self.critic = HorizonCritic(obs_dim, offsets, c.d_model, c.depth, p.time_embedding)
+            self.invdyn = InverseDynamicsMLP(act_dim, 2 * obs_dim, i.hidden, i.layers, i.emb_dim)
+            self.planner_ema = EMA(self.planner, p.ema)
+            self.invdyn_ema = EMA(self.invdyn, i.ema)
+            self.sde = VPSDE()
+            self.ddpm = DDPM(i.steps)
 
     def parameter_counts(self) -> dict[str, int]:
         count = lambda m: sum(x.numel() for x in m.parameters())

@@ -41,6 +41,7 @@ class BCTrainer:
     method = METHOD
 
     def __init__(self, task: Task, schedule, cfg: Config, dataset: Dataset):
+        cfg = cfg.on_device()
         self.task, self.schedule, self.cfg = task, None, cfg
         if cfg.train.threads > 0:
             torch.set_num_threads(cfg.train.threads)
@@ -52,7 +53,8 @@ class BCTrainer:
         self.normalizer = _normalizer(self.obs)
         self.obs = self.normalizer.normalize(self.obs)
         b = cfg.bc
-        self.net = BCPolicyNet(self.obs.shape[1], self.actions.shape[1], b.hidden, b.layers).to(dev)
+        with torch.device(dev):
+            self.net = BCPolicyNet(self.obs.shape[1], self.actions.shape[1], b.hidden, b.layers)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=b.lr)
         self.generator = torch.Generator(device=dev).manual_seed(cfg.train.seed)
         self.step = 0
@@ -95,9 +97,11 @@ class BCPolicy:
 
     def __init__(self, state: dict, cfg: Config, task: Task, device: str = "cpu"):
         self.state_dims = task.state_dims(cfg.data.state)
-        self.norm = Normalizer.from_state(state["normalizer"])
+        norm = Normalizer.from_state(state["normalizer"])
+        self.norm = Normalizer(norm.state_mean.to(device), norm.state_std.to(device), norm.value_min, norm.value_max)
         obs_dim = len(self.norm.state_mean)
-        self.net = BCPolicyNet(obs_dim, task.act_dim, cfg.bc.hidden, cfg.bc.layers).to(device)
+        with torch.device(device):  # built where it runs, never on the default device first
+            self.net = BCPolicyNet(obs_dim, task.act_dim, cfg.bc.hidden, cfg.bc.layers)
         self.net.load_state_dict(state["policy"])
         self.net.eval()
         self.device = device

@@ -44,33 +44,36 @@ def _run(prog: str, body: Callable[[argparse.Namespace], int], parser: argparse.
         return 130
 
 
+def _add_device(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--device", default=None, metavar="{auto,cpu,cuda,cuda:N}",
+                   help=f"{what}; auto = CUDA when torch sees a GPU (sets train.device)")
+
+
+def _device(spec: str | None) -> str | None:
+    """``--device`` checked on this machine before any work: CUDA where there is none is bad input."""
+    if spec is None:
+        return None
+    from mdd import device
+
+    device.resolve(spec)
+    return spec
+
+
 def _add_size(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", "--episodes", dest="size", type=int, default=None,
                    help="dataset size (environment steps for mazes, demonstrations for Kitchen); default: the task's")
 
 
-def resolve_dataset(task, source: str | None, size: int | None = None, seed: int = 0, progress: bool = True):
-    """Load ``source``, or the task's default dataset, generating it into MDD_DATA_DIR on first use."""
-    from mdd.data import loaders, storage
+def resolve_dataset(task, source: str | None, size: int | None = None, seed: int = 0, progress: bool = True,
+                    root: Path | None = None):
+    """Load ``source``, or the task's default dataset, generating it on first use into ``root``
+    (default: MDD_DATA_DIR's datasets/)."""
+    from mdd.data import defaults, loaders
 
     if source:
         ds = loaders.load_dataset(source, task)
         return ds.validate(f"dataset {source}", task.obs_dim, task.act_dim), source
-    size = size or task.default_dataset_size
-    path = task.default_dataset_path()
-    if size != task.default_dataset_size or seed:
-        path = path.with_name(f"{task.name}-{size}-s{seed}.hdf5")
-    ds = loaders.load_dataset(str(path)) if path.exists() else None
-    # only files this project generated carry a generator version; a user's own file is kept
-    made_by = ds.meta.get("generator_version") if ds is not None else None
-    stale = made_by is not None and str(made_by) != task.generator_version
-    if ds is None or stale:
-        why = (f"its generator version {made_by} is not the current "
-               f"{task.generator_version}: regenerating" if stale else "generating")
-        print(f"{task.name} dataset ({size}) at {path}: {why}", file=sys.stderr)
-        storage.save(task.generate_dataset(size, seed=seed, progress=progress), path)
-        ds = loaders.load_dataset(str(path))
-    return ds.validate(f"dataset {path}", task.obs_dim, task.act_dim), str(path)
+    return defaults.default_dataset(task, size, seed, progress, root)
 
 
 # -- mdd-data -----------------------------------------------------------------------------------
@@ -135,11 +138,14 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ledger", type=Path, default=None, help="append each --eval-at evaluation to this results ledger")
     parser.add_argument("--no-mlflow", action="store_true", help="do not track the run in MLflow")
     parser.add_argument("--quiet", action="store_true")
+    _add_device(parser, "where to train (default: the config's train.device, auto; a resumed run may move)")
 
     def body(args: argparse.Namespace) -> int:
         from mdd.config import parse_set_args, resolve
         from mdd.tasks import get_task
         from mdd.train import train
+
+        device = _device(args.device)
 
         task = get_task(args.task)
         if args.method == "bc" and args.schedule:
@@ -149,6 +155,7 @@ def train_main(argv: list[str] | None = None) -> int:
             raise MddError("--set cannot change a resumed run: it continues with its checkpoint's config")
         cfg = resolve(args.profile, task.overrides_for(args.profile), parse_set_args(args.set))
         task.check_config(cfg)
+        _device(device or (None if args.resume else cfg.train.device))  # no CUDA here: one line, before any work
         label = str(schedule).replace(",", "_") if args.method == "mdd" else args.method
         run_dir = args.out or Path("runs") / task.name / label
         budgets = _eval_steps(args.eval_at, cfg.bc.steps if args.method == "bc" else cfg.train.steps)
@@ -160,10 +167,10 @@ def train_main(argv: list[str] | None = None) -> int:
         for stop in budgets or [None]:
             result = train(task, schedule, cfg, ds, run_dir, resume=resume, profile=args.profile,
                            dataset_source=source, progress=not args.quiet, track=not args.no_mlflow,
-                           stop_after=stop, method=args.method)
+                           stop_after=stop, method=args.method, device_override=device)
             resume = True
             if stop is not None:
-                _evaluate_and_record(run_dir, args.episodes, args.ledger, args.no_mlflow, args.quiet)
+                _evaluate_and_record(run_dir, args.episodes, args.ledger, args.no_mlflow, args.quiet, device)
         print(f"trained {task.name} {schedule if args.method == 'mdd' else args.method} to step {result.step} in {result.seconds:.0f} s -> {result.run_dir}")
         return 0
 
@@ -183,10 +190,10 @@ def _eval_steps(text: str | None, total: int) -> list[int]:
 
 
 def _evaluate_and_record(run_dir: Path, episodes: int | None, ledger: Path | None, no_mlflow: bool,
-                         quiet: bool) -> None:
+                         quiet: bool, device: str | None = None) -> None:
     from mdd.evaluate import evaluate
 
-    result = evaluate(run_dir, episodes, progress=not quiet, track=not no_mlflow)
+    result = evaluate(run_dir, episodes, progress=not quiet, track=not no_mlflow, device=device)
     print(result.summary(), flush=True)
     if ledger is not None:
         from mdd.report import ledger as results
@@ -210,6 +217,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", default=None, help="with --diagnose: data to check on (default: the run's)")
     parser.add_argument("--no-mlflow", action="store_true")
     parser.add_argument("--quiet", action="store_true")
+    _add_device(parser, "where to evaluate (default: the device the run trained on)")
 
     def body(args: argparse.Namespace) -> int:
         from dataclasses import asdict
@@ -217,10 +225,12 @@ def eval_main(argv: list[str] | None = None) -> int:
         from mdd.config import parse_set_args
         from mdd.evaluate import evaluate
 
+        device = _device(args.device)
         if args.diagnose:
             from mdd.diagnose import diagnose_run
 
-            result = diagnose_run(args.run_dir, args.dataset, seed=args.seed, overrides=parse_set_args(args.set))
+            result = diagnose_run(args.run_dir, args.dataset, seed=args.seed, overrides=parse_set_args(args.set),
+                                  device=device)
             print(result.to_json() if args.json else result.to_markdown())
             return 0
         if args.episodes is not None and args.episodes < 1:
@@ -228,7 +238,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         if args.num_envs is not None and args.num_envs < 1:
             raise MddError(f"--num-envs {args.num_envs} must be >= 1")
         result = evaluate(args.run_dir, args.episodes, args.seed, args.num_envs, parse_set_args(args.set),
-                          progress=not (args.quiet or args.json), track=not args.no_mlflow)
+                          progress=not (args.quiet or args.json), track=not args.no_mlflow, device=device)
         if args.ledger is not None:
             from mdd.report import ledger
 
@@ -262,8 +272,13 @@ def sweep_main(argv: list[str] | None = None) -> int:
         parser.add_argument(flag, type=int, default=None, help=f"override the space's {help_}")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override for every trial")
     parser.add_argument("--tasks", default=None, help="comma-separated subset of the domain's tasks (default: all)")
+    parser.add_argument("--storage-path", type=Path, default=None, metavar="DIR",
+                        help="a directory every node mounts: trial directories, checkpoints and datasets live there "
+                             "(needed on a cluster of several nodes)")
     parser.add_argument("--no-ray", action="store_true", help="run trials one by one in this process")
     parser.add_argument("--no-mlflow", action="store_true")
+    _add_device(parser, "where the trials train and evaluate (auto: CUDA when the Ray cluster has GPUs; "
+                        "train.gpus sets each trial's share, default 1 on CUDA)")
 
     def body(args: argparse.Namespace) -> int:
         from mdd.config import parse_set_args, resolve
@@ -277,6 +292,8 @@ def sweep_main(argv: list[str] | None = None) -> int:
             min_segments=args.segments_min, max_segments=args.segments_max, span_min=args.span_min,
             span_max=args.span_max, rungs=args.rungs)
         overrides = parse_set_args(args.set)
+        if args.device is not None:
+            overrides["train.device"] = args.device
         cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **overrides})
         for task in tasks:
             task.check_config(cfg)
@@ -284,14 +301,17 @@ def sweep_main(argv: list[str] | None = None) -> int:
         opts = SweepOptions(domain=args.domain, trials=args.trials, space=space, out=out, workers=args.workers,
                             seeds=args.seeds, resume=args.resume, address=args.address, storage=args.storage,
                             use_ray=not args.no_ray, seed=args.seed, track=not args.no_mlflow, overrides=overrides,
-                            tasks=args.tasks.split(",") if args.tasks else None)
+                            tasks=args.tasks.split(",") if args.tasks else None, storage_path=args.storage_path)
 
-        def ensure_dataset(task) -> str:
+        def ensure_dataset(task, root: Path | None):
             """Before any worker starts: the dataset exists and the references can train on it."""
+            from mdd.data.defaults import DatasetRef
+
             task.reference_scores()  # computed once here rather than by every worker
-            ds, source = resolve_dataset(task, None, cfg.data.size or None)
+            size = cfg.data.size or task.default_dataset_size
+            ds, source = resolve_dataset(task, None, size, root=root)
             task.check_trainable(ds, task.dv_schedule)
-            return source
+            return DatasetRef.of(task, ds, source, size)
 
         start = time.perf_counter()
         study = run_sweep(opts, ensure_dataset, echo=lambda line: print(line, flush=True))
@@ -334,6 +354,7 @@ def report_main(argv: list[str] | None = None) -> int:
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
     abl.add_argument("--out", type=Path, default=Path("runs") / "ablations", help="run folders (default: runs/ablations)")
     abl.add_argument("--dry-run", action="store_true", help="list what is missing and stop")
+    _add_device(abl, "where to train and evaluate")
 
     def tables_body(args: argparse.Namespace) -> int:
         from mdd.report.build import build
@@ -357,6 +378,8 @@ def report_main(argv: list[str] | None = None) -> int:
 
         domain_tasks(args.domain)  # unknown domain: one line
         overrides = parse_set_args(args.set)
+        if _device(args.device) is not None:
+            overrides["train.device"] = args.device
         resolve(args.profile, None, overrides)  # bad profile or override: one line, before any work
         try:
             have = measured_runs(store_uri(None))

@@ -12,6 +12,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, get_type_hints
 
+from mdd import device
 from mdd.errors import ConfigError
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -77,8 +78,8 @@ class TrainConfig:
     batch_size: int = 128
     seed: int = 0
     threads: int = 0  # torch intra-op threads; 0 leaves torch's default
-    device: str = "cpu"
-    gpus: float = 0.0  # GPU share a sweep worker reserves for one trial (Ray resources)
+    device: str = "auto"  # auto (CUDA when torch sees a GPU, else CPU), cpu, cuda or cuda:N (mdd.device)
+    gpus: float = 0.0  # GPU share of one sweep trial, training and evaluation (Ray resources; 0 = 1 on CUDA)
     precision: str = "auto"  # "auto" (bf16 on AMX/AVX-512-bf16 CPUs and CUDA, else fp32), "fp32", "bf16"
     compile: bool = True  # torch.compile the networks (falls back to eager where inductor cannot build)
     keep_freed_memory: bool = True  # glibc keeps freed heap pages for the next step (accel.keep_freed_memory)
@@ -131,6 +132,12 @@ class Config:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
+
+    def on_device(self, spec: str | None = None) -> "Config":
+        """A copy whose ``train.device`` is resolved on this machine (``spec``, else its own)."""
+        cfg = Config.from_dict(self.to_dict())
+        cfg.train.device = device.resolve(spec or self.train.device)
+        return cfg
 
     @classmethod
     def from_dict(cls, data: dict[str, dict[str, Any]]) -> "Config":
@@ -301,6 +308,9 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"config value critic.steps={cfg.critic.steps} must be >= 0 (0 = every step)")
     if not 1 <= cfg.invdyn.sampling_steps <= cfg.invdyn.steps:
         raise ConfigError(f"config value invdyn.sampling_steps={cfg.invdyn.sampling_steps} must be in 1..invdyn.steps")
+    device.check(cfg.train.device)
+    if cfg.train.gpus < 0:
+        raise ConfigError(f"config value train.gpus={cfg.train.gpus} must be >= 0")
     if cfg.planner.time_embedding not in TIME_EMBEDDINGS:
         raise ConfigError(f"config value planner.time_embedding={cfg.planner.time_embedding!r}: "
                           f"use one of {', '.join(TIME_EMBEDDINGS)}")

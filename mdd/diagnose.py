@@ -77,7 +77,7 @@ class Diagnosis:
 def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, seed: int = 0,
              task: str = "", step: int = 0) -> Diagnosis:
     """The three checks on ``samples`` data states drawn with ``seed`` (``task`` and ``step`` label the result)."""
-    g = torch.Generator().manual_seed(seed)
+    g = torch.Generator(device=windows.device).manual_seed(seed)
     jump = windows.schedule.first_jump
 
     policy = windows.sample_policy_starts(samples, g)
@@ -107,13 +107,14 @@ def diagnose(planner: MCSSPlanner, windows: WindowDataset, samples: int = 128, s
 
 
 def diagnose_run(run_dir: str | os.PathLike, dataset: str | None = None, samples: int = 128,
-                 seed: int = 0, overrides: dict | None = None) -> Diagnosis:
+                 seed: int = 0, overrides: dict | None = None, device: str | None = None) -> Diagnosis:
     """Diagnose a planner run on its training data (``run.json``'s dataset) or on ``dataset``,
-    with planning ``overrides`` (e.g. plan.temperature) as an evaluation would take them."""
+    with planning ``overrides`` (e.g. plan.temperature) as an evaluation would take them, on
+    ``device`` (default: the device the run trained on)."""
     from mdd.evaluate import load_policy
 
     run_dir = Path(run_dir)
-    planner, state, cfg = load_policy(run_dir, seed, {"plan.compile": False, **(overrides or {})})
+    planner, state, cfg = load_policy(run_dir, seed, {"plan.compile": False, **(overrides or {})}, device)
     if not isinstance(planner, MCSSPlanner):
         raise MddError(f"{run_dir} is a {state.get('method')} run: --diagnose checks a planner's halves")
     if dataset is None:
@@ -125,5 +126,6 @@ def diagnose_run(run_dir: str | os.PathLike, dataset: str | None = None, samples
         raise MddError(f"dataset {dataset} not found: pass --dataset")
     task = get_task(state["task"])
     data = loaders.load_dataset(dataset, task).with_state(task.state_dims(cfg.data.state))
-    windows = WindowDataset(data, Schedule.parse(state["schedule"]), task.value, task.rebase_dims)
+    windows = WindowDataset(data, Schedule.parse(state["schedule"]), task.value, task.rebase_dims,
+                            device=str(planner.device))
     return diagnose(planner, windows, samples, seed, task.name, int(state["step"]))

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mdd import checkpoint, tracking
+from mdd import checkpoint, device as devices, tracking
 from mdd.agent import Agent
 from mdd.data.windows import Normalizer
 from mdd.config import Config
@@ -74,16 +74,20 @@ def _planner(state: dict, cfg: Config, seed: int, device: str) -> MCSSPlanner:
 
 
 def load_planner(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | None = None,
-                 device: str = "cpu") -> tuple[MCSSPlanner, dict]:
+                 device: str | None = None) -> tuple[MCSSPlanner, dict]:
+    """The run's MCSS planner on ``device`` (default: the device the run trained on)."""
     state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
-    return _planner(state, _run_config(state, overrides), seed, device), state
+    cfg = _run_config(state, overrides)
+    return _planner(state, cfg, seed, devices.resolve(device or cfg.train.device)), state
 
 
 def load_policy(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | None = None,
-                device: str = "cpu") -> tuple[object, dict, Config]:
-    """The run's batched policy (the MCSS planner, or a BC network), its checkpoint and config."""
+                device: str | None = None) -> tuple[object, dict, Config]:
+    """The run's batched policy (the MCSS planner, or a BC network), its checkpoint and config,
+    on ``device`` (default: the device the run trained on, its config's ``train.device``)."""
     state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
     cfg = _run_config(state, overrides)
+    device = devices.resolve(device or cfg.train.device)
     if state.get("method", "mdd") == "bc":
         from mdd.bc import BCPolicy
 
@@ -92,8 +96,9 @@ def load_policy(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | Non
 
 
 def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int = 0, num_envs: int | None = None,
-             overrides: dict | None = None, progress: bool = True, track: bool = True) -> EvalResult:
-    planner, state, cfg = load_policy(run_dir, seed, overrides)
+             overrides: dict | None = None, progress: bool = True, track: bool = True,
+             device: str | None = None) -> EvalResult:
+    planner, state, cfg = load_policy(run_dir, seed, overrides, device)
     task = get_task(state["task"])
     episodes = episodes or cfg.eval.episodes
     ref = task.reference_scores()

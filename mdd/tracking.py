@@ -50,7 +50,36 @@ def _create_store_once(uri: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock"):
         MlflowClient(tracking_uri=uri).search_experiments(max_results=1)
+        _write_ahead_log(path)
     _READY.add(uri)
+
+
+def _write_ahead_log(path: Path) -> None:
+    """Put the SQLite store in WAL mode (kept in the file): readers then never block the one writer,
+    which is what several sweep workers logging at once need."""
+    import sqlite3
+
+    with contextlib.closing(sqlite3.connect(path, timeout=60)) as db:
+        if db.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+            db.execute("PRAGMA journal_mode=WAL")
+
+
+def _locked(exc: BaseException) -> bool:
+    return "database is locked" in str(exc) or "database is busy" in str(exc)
+
+
+def _retrying(call, *args, **kwargs):
+    """``call`` again while a local SQLite store is locked by another writer (up to about 2 minutes):
+    a sweep's workers write to one file, and a lost metric or run is worse than a wait."""
+    delay = 0.05
+    for attempt in range(40):
+        try:
+            return call(*args, **kwargs)
+        except Exception as exc:
+            if not _locked(exc) or attempt == 39:
+                raise
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
 
 
 def _artifact_location(uri: str, experiment: str) -> str | None:
@@ -65,13 +94,13 @@ def _artifact_location(uri: str, experiment: str) -> str | None:
 
 def experiment_id(name: str) -> str:
     c = client()
-    exp = c.get_experiment_by_name(name)
+    exp = _retrying(c.get_experiment_by_name, name)
     if exp is not None:
         return exp.experiment_id
     try:
-        return c.create_experiment(name, artifact_location=_artifact_location(c.tracking_uri, name))
+        return _retrying(c.create_experiment, name, artifact_location=_artifact_location(c.tracking_uri, name))
     except Exception:  # another worker created it first
-        return c.get_experiment_by_name(name).experiment_id
+        return _retrying(c.get_experiment_by_name, name).experiment_id
 
 
 class Tracker:
@@ -84,24 +113,25 @@ class Tracker:
         if self.run_id:
             from mlflow.entities import Param
 
-            client().log_batch(self.run_id, params=[Param(k, str(v)[:6000]) for k, v in values.items()])
+            _retrying(client().log_batch, self.run_id, params=[Param(k, str(v)[:6000]) for k, v in values.items()])
 
     def metrics(self, values: dict[str, float], step: int | None = None) -> None:
         if self.run_id:
             from mlflow.entities import Metric
 
             now = int(time.time() * 1000)
-            client().log_batch(self.run_id, metrics=[Metric(k, float(v), now, step or 0) for k, v in values.items()])
+            _retrying(client().log_batch, self.run_id,
+                      metrics=[Metric(k, float(v), now, step or 0) for k, v in values.items()])
 
     def tags(self, values: dict[str, str]) -> None:
         if self.run_id:
             from mlflow.entities import RunTag
 
-            client().log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in values.items()])
+            _retrying(client().log_batch, self.run_id, tags=[RunTag(k, str(v)) for k, v in values.items()])
 
     def artifact(self, path: str, artifact_path: str | None = None) -> None:
         if self.run_id:
-            client().log_artifact(self.run_id, path, artifact_path)
+            _retrying(client().log_artifact, self.run_id, path, artifact_path)
 
 
 @contextlib.contextmanager
@@ -116,14 +146,16 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
     all_tags = dict(tags or {})
     if parent_run_id:
         all_tags[PARENT_TAG] = parent_run_id
+    if run_id is not None and not _exists(c, run_id):
+        run_id = None  # recorded in another store (or deleted there): start a new run
     if run_id is None:
-        created = c.create_run(experiment_id(experiment), run_name=run_name, tags=all_tags)
+        created = _retrying(c.create_run, experiment_id(experiment), run_name=run_name, tags=all_tags)
         run_id = created.info.run_id
         tracker = Tracker(run_id)
         if params:
             tracker.params(params)
     else:
-        c.update_run(run_id, status="RUNNING")
+        _retrying(c.update_run, run_id, status="RUNNING")
         tracker = Tracker(run_id)
         if all_tags:
             tracker.tags(all_tags)
@@ -135,7 +167,19 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         status = "KILLED"
         raise
     finally:
-        c.set_terminated(run_id, status=status)
+        _retrying(c.set_terminated, run_id, status=status)
+
+
+def _exists(c, run_id: str) -> bool:
+    from mlflow.exceptions import MlflowException
+
+    try:
+        _retrying(c.get_run, run_id)
+        return True
+    except MlflowException as exc:
+        if "RESOURCE_DOES_NOT_EXIST" in str(getattr(exc, "error_code", "")) or "not found" in str(exc).lower():
+            return False
+        raise
 
 
 def log_to_run(run_id: str, values: dict[str, float], tags: dict[str, str] | None = None,

@@ -94,6 +94,7 @@ class Trainer:
     method = "mdd"
 
     def __init__(self, task: Task, schedule: Schedule, cfg: Config, dataset: Dataset):
+        cfg = cfg.on_device()  # the checkpoint records the device the run really trained on
         self.task, self.schedule, self.cfg = task, schedule, cfg
         _set_threads(cfg)
         torch.manual_seed(cfg.train.seed)
@@ -222,17 +223,27 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def _started_run_id(run_dir: Path) -> str | None:
+    """The MLflow run of an earlier start in ``run_dir`` (its run.json), continued rather than duplicated."""
+    try:
+        return json.loads((run_dir / RUN_FILE).read_text()).get("mlflow_run_id") or None
+    except (OSError, ValueError):
+        return None
+
+
 def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir: str | os.PathLike,
           resume: bool = False, profile: str = "custom", dataset_source: str = "", progress: bool = True,
           track: bool = True, stop_after: int | None = None, experiment: str | None = None,
           parent_run_id: str | None = None, extra_tags: dict[str, str] | None = None,
-          method: str = "mdd") -> TrainResult:
+          method: str = "mdd", device_override: str | None = None) -> TrainResult:
     """Train into ``run_dir``.
 
     ``stop_after`` ends at that step with a checkpoint (a sweep's rungs, or a test's
     interruption); a later call with ``resume=True`` continues. ``experiment``,
     ``parent_run_id`` and ``extra_tags`` place the MLflow run (a sweep nests it under a trial).
     ``method`` "bc" trains the behaviour-cloning baseline instead (``schedule`` is then unused).
+    The run trains on ``device_override`` if given (a resumed run may move), else on its config's
+    ``train.device``, resolved here: the checkpoint records the device it really ran on.
     """
     cls = trainer_class(method)
     if cls is not Trainer:
@@ -246,9 +257,10 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
         cfg = Config.from_dict(json.loads(state["config"]))
     elif ckpt_path.exists():
         raise CheckpointError(f"{run_dir} already holds a run: pass --resume to continue it, or another --out")
+    cfg = cfg.on_device(device_override)
 
     trainer = cls(task, schedule, cfg, dataset)
-    mlflow_run_id = None
+    mlflow_run_id = _started_run_id(run_dir)  # a start that died before its first checkpoint
     if state is not None:
         trainer.load_state_dict(state)
         mlflow_run_id = state.get("mlflow_run_id") or None

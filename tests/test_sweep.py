@@ -6,6 +6,7 @@ import optuna
 import pytest
 
 from mdd.cli import resolve_dataset, sweep_main
+from mdd.data.defaults import DatasetRef
 from mdd.sweep.runner import SweepOptions, ranked, run_sweep
 from mdd.sweep.space import space_for
 
@@ -18,8 +19,9 @@ def options(tmp_path, trials, **kw):
     return SweepOptions(domain="maze2d", trials=trials, space=space, out=tmp_path / "sweep", **kw)
 
 
-def ensure(task):
-    return resolve_dataset(task, None, 4000, progress=False)[1]
+def ensure(task, root=None):
+    ds, path = resolve_dataset(task, None, 4000, progress=False, root=root)
+    return DatasetRef.of(task, ds, path, 4000)
 
 
 def states(study):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -81,6 +82,18 @@ class Dataset:
         if act_dim is not None and self.act_dim != act_dim:
             raise DatasetError(f"{source}: actions have {self.act_dim} dims but the task's env has {act_dim}")
         return self
+
+
+def content_hash(dataset: Dataset) -> str:
+    """SHA-256 of the steps themselves (every array's dtype, shape and bytes), not of the file:
+    two nodes that generate the same dataset agree although their files' creation times differ."""
+    h = hashlib.sha256()
+    arrays = [(k, getattr(dataset, k)) for k in REQUIRED] + sorted((f"infos/{k}", v) for k, v in dataset.infos.items())
+    for name, arr in arrays:
+        arr = np.ascontiguousarray(arr)
+        h.update(f"{name}:{arr.dtype.str}:{arr.shape};".encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
 
 
 def _encode_attr(value: Any) -> Any:

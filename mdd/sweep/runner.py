@@ -4,12 +4,20 @@ Study state lives in Optuna storage in the sweep directory (SQLite by default, a
 storage URL accepted), so ``--resume`` continues a killed sweep: finished trials are kept,
 trials that were running when the driver died are marked failed ("interrupted") and their
 schedules re-enqueued to continue from their checkpoints.
+
+On a cluster of several nodes (``--address``) every trial may run anywhere: the study and the
+MLflow store must be servers every node reaches, and the trials' directories (checkpoints,
+eval.json, datasets) live under ``--storage-path``, a directory every node mounts. A trial whose
+node dies is retried by Ray from its last checkpoint in the same MLflow run; one whose retries
+are spent is marked failed by the driver and its schedule re-enqueued (Optuna's heartbeat does
+not cover ask/tell studies).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import secrets
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,8 +25,9 @@ from typing import Any, Callable, Protocol
 
 import optuna
 
-from mdd import tracking
+from mdd import device as devices, tracking
 from mdd.config import resolve
+from mdd.data.defaults import DatasetRef
 from mdd.errors import ConfigError, MddError
 from mdd.paths import data_dir, default_tracking_uri
 from mdd.schedule import Schedule
@@ -28,6 +37,7 @@ from mdd.tasks import domain_tasks
 
 SWEEP_FILE = "sweep.json"
 MAX_RESAMPLES = 200  # consecutive constraint violations before the space is declared impossible
+MAX_REQUEUES = 2  # times a schedule whose worker was lost (Ray's retries spent) is enqueued again
 
 
 @dataclass
@@ -46,6 +56,7 @@ class SweepOptions:
     track: bool = True
     overrides: dict[str, Any] = field(default_factory=dict)
     tasks: list[str] | None = None  # a subset of the domain's tasks (default: all of them)
+    storage_path: Path | None = None  # a directory every node mounts: trial dirs and datasets live there
 
     def domain_tasks(self):
         tasks = domain_tasks(self.domain)
@@ -122,28 +133,125 @@ class InProcessExecutor:
         pass
 
 
-class RayExecutor:
-    def __init__(self, opts: SweepOptions, storage_url: str, study_name: str, cpus: int, gpus: float):
-        import ray
-        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+class WorkerLost(MddError):
+    """A trial's worker or node died and Ray's retries are spent: the trial did not fail on its own."""
 
-        self.ray = ray
-        address = opts.address or os.environ.get("RAY_ADDRESS")
-        env = {"MDD_DATA_DIR": str(data_dir()), "MLFLOW_TRACKING_URI": default_tracking_uri(),
-               "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": str(cpus)}
+
+class RayCluster:
+    """The sweep's Ray: an existing cluster (``--address`` or RAY_ADDRESS), else a local instance
+    started here (Ray's ``address="local"``, so a stale ``ray_current_cluster`` file of a cluster
+    that is gone is never joined)."""
+
+    def __init__(self, address: str | None, num_cpus: int):
+        import ray
+
+        self.ray, self.address = ray, address or os.environ.get("RAY_ADDRESS") or None
+        env = {"MLFLOW_TRACKING_URI": tracking_uri(), "PYTHONWARNINGS": "ignore"}
+        if not self.address:  # this machine's data directory is the workers' too
+            env["MDD_DATA_DIR"] = str(data_dir())
         kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env}, "include_dashboard": False,
                                   "log_to_driver": False, "configure_logging": False}
-        if address:
-            kwargs["address"] = address
+        if self.address:
+            kwargs["address"] = self.address
         else:
-            kwargs["num_cpus"] = max(opts.workers * cpus, os.cpu_count() or 1)
+            kwargs.update(address="local", num_cpus=num_cpus)
         self.started_here = not ray.is_initialized()
-        ray.init(**kwargs)
+        try:
+            ray.init(**kwargs)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise MddError(f"cannot connect to the Ray cluster at {self.address} ({str(exc).splitlines()[0][:160]})") from None
+
+    def nodes(self) -> list[dict]:
+        return [n for n in self.ray.nodes() if n.get("Alive")]
+
+    def gpus(self) -> float:
+        return float(self.ray.cluster_resources().get("GPU", 0))
+
+    def unreached(self, path: Path) -> list[str]:
+        """The nodes on which ``path`` (a file the driver just wrote) does not exist."""
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        probe = self.ray.remote(num_cpus=0)(os.path.exists)
+        nodes = self.nodes()
+        refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                .remote(str(path)) for n in nodes]
+        return [n.get("NodeManagerAddress", n["NodeID"]) for n, seen in zip(nodes, self.ray.get(refs, timeout=120))
+                if not seen]
+
+    def shutdown(self) -> None:
+        if self.started_here:
+            self.ray.shutdown()
+
+
+def tracking_uri() -> str:
+    return default_tracking_uri()
+
+
+def _local_url(url: str) -> bool:
+    """A store URL that names a file of this machine (SQLite, a file store, a bare path)."""
+    return url.startswith(("sqlite:", "file:")) or "://" not in url
+
+
+def check_cluster(opts: SweepOptions, cluster: RayCluster) -> None:
+    """On a cluster of several nodes, refuse stores and paths that only this machine has, before any trial."""
+    nodes = cluster.nodes()
+    if len(nodes) < 2:
+        return
+    n = len(nodes)
+    if opts.storage is None or _local_url(opts.storage):
+        what = "the default SQLite file in --out" if opts.storage is None else opts.storage
+        raise ConfigError(f"a sweep on {n} nodes needs an Optuna storage every node reaches, not {what}: "
+                          "pass --storage postgresql://USER@HOST/DB")
+    if opts.track and _local_url(tracking_uri()):
+        raise ConfigError(f"a sweep on {n} nodes needs an MLflow server every node reaches, not "
+                          f"MLFLOW_TRACKING_URI={tracking_uri()}: set MLFLOW_TRACKING_URI=http://HOST:PORT "
+                          "(mlflow server), or pass --no-mlflow")
+    if opts.storage_path is None:
+        raise ConfigError(f"a sweep on {n} nodes needs --storage-path DIR, a directory every node mounts "
+                          "(trial directories, checkpoints, datasets)")
+    probe = opts.storage_path / ".mdd-probe" / secrets.token_hex(8)
+    probe.parent.mkdir(parents=True, exist_ok=True)
+    probe.write_text("mdd")
+    try:
+        missing = cluster.unreached(probe)
+    finally:
+        probe.unlink(missing_ok=True)
+    if missing:
+        raise ConfigError(f"--storage-path {opts.storage_path} is not visible on node(s) {', '.join(missing)}: "
+                          "mount it on every node at the same path")
+
+
+def trial_device(cfg, cluster: RayCluster | None) -> tuple[str, float]:
+    """The device the trials run on and each trial's GPU share (Ray's num_gpus), from train.device
+    and train.gpus: auto is CUDA when the cluster (or, without Ray, this machine) has a GPU."""
+    spec, gpus = devices.check(cfg.train.device), cfg.train.gpus
+    if cluster is None:
+        return devices.resolve(spec), 0.0
+    have = cluster.gpus()
+    if spec == "auto":
+        spec = "cuda" if have > 0 else "cpu"
+    if spec.startswith("cuda:"):
+        raise ConfigError(f"device {spec!r}: a sweep's trials get their GPU from Ray, use --device cuda")
+    if spec == "cuda":
+        if have <= 0:
+            raise ConfigError("device 'cuda' asked for, but the Ray cluster has no GPU: use --device cpu (or auto)")
+        return spec, gpus or 1.0
+    if gpus > 0:
+        raise ConfigError(f"train.gpus={gpus} reserves GPUs for trials that run on the CPU: add --device cuda")
+    return spec, 0.0
+
+
+class RayExecutor:
+    def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, cpus: int, gpus: float):
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        ray = self.ray = cluster.ray
         node = ray.get_runtime_context().get_node_id()
         # The reporter talks to the study's storage, which lives beside the driver.
         self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name)
-        self.remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=2)(_remote_trial)
+        self.remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=2)(_remote_trial).options(
+            runtime_env={"env_vars": {"OMP_NUM_THREADS": str(cpus)}})
         self.refs: dict[Any, int] = {}
 
     def submit(self, spec: TrialSpec) -> None:
@@ -152,19 +260,22 @@ class RayExecutor:
     def poll(self):
         if not self.refs:
             return []
+        from ray.exceptions import RayTaskError
+
         done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=5.0)
         out = []
         for ref in done:
             number = self.refs.pop(ref)
             try:
                 out.append((number, self.ray.get(ref)))
-            except Exception as exc:
+            except RayTaskError as exc:  # the trial's own error
                 out.append((number, getattr(exc, "cause", None) or exc))
+            except Exception as exc:  # its worker or node was lost, and Ray's retries with it
+                out.append((number, WorkerLost(f"{exc.__class__.__name__}: {str(exc).splitlines()[0][:200]}")))
         return out
 
     def shutdown(self) -> None:
-        if self.started_here:
-            self.ray.shutdown()
+        pass
 
 
 class _StorageReporter:
@@ -223,14 +334,20 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
         meta = json.loads(meta_path.read_text())
         if meta["domain"] != opts.domain:
             raise MddError(f"{out} holds a {meta['domain']} sweep, not {opts.domain}")
+        meta.setdefault("work_root", str((out / "trials").resolve()))
         return meta, meta["storage"]
     if meta_path.exists():
         raise MddError(f"{out} already holds a sweep: pass --resume to continue it, or another --out")
     out.mkdir(parents=True, exist_ok=True)
     storage = opts.storage or f"sqlite:///{(out / 'study.db').resolve()}"
+    created = time.strftime("%Y-%m-%dT%H:%M:%S")
+    # On shared storage each sweep gets its own folder, so two sweeps with one --storage-path never mix.
+    work_root = (opts.storage_path / "trials" / f"{opts.domain}-{created.replace(':', '')}-{secrets.token_hex(3)}"
+                 if opts.storage_path else out / "trials")
     meta = {"domain": opts.domain, "study_name": f"mdd-{opts.domain}", "storage": storage,
             "space": opts.space.source, "profile": opts.space.profile, "seeds": opts.seeds,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "mlflow_run_id": None}
+            "created": created, "mlflow_run_id": None, "work_root": str(work_root.resolve()),
+            "storage_path": str(opts.storage_path.resolve()) if opts.storage_path else None}
     return meta, storage
 
 
@@ -241,6 +358,8 @@ def _write_meta(out: Path, meta: dict) -> None:
 
 
 def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str], None] = print) -> optuna.Study:
+    """Run (or ``opts.resume``) the sweep. ``ensure_dataset(task, root)`` makes the task's dataset
+    available before any trial (generated into ``root`` when that is given) and returns its DatasetRef."""
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     space, tasks = opts.space, opts.domain_tasks()
     if space.domain != opts.domain:
@@ -250,6 +369,20 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
     if opts.trials < 1 or opts.workers < 1 or opts.seeds < 1:
         raise ConfigError("--trials, --workers and --seeds must be >= 1")
     profile_cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **opts.overrides})
+    cpus = max(1, profile_cfg.train.threads)
+    cluster = RayCluster(opts.address, max(opts.workers * cpus, os.cpu_count() or 1)) if opts.use_ray else None
+    try:
+        if cluster is not None:
+            check_cluster(opts, cluster)
+        device, gpus = trial_device(profile_cfg, cluster)
+        return _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, gpus)
+    finally:
+        if cluster is not None:
+            cluster.shutdown()
+
+
+def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, gpus) -> optuna.Study:
+    space, tasks = opts.space, opts.domain_tasks()
     meta, storage = _prepare_dir(opts)
     try:
         study = optuna.create_study(study_name=meta["study_name"], storage=storage, direction="maximize",
@@ -271,14 +404,13 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
             optuna.trial.Trial(study, t._trial_id).set_user_attr("interrupted", True)
             study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-            attrs = {k: v for k, v in t.user_attrs.items() if k in ("reference", "schedule")}
-            attrs["resume_dir"] = t.user_attrs.get("work_dir", "")
-            study.enqueue_trial(t.params, user_attrs=attrs)
+            _requeue(study, t)
             echo(f"trial {t.number} ({t.user_attrs.get('schedule', '?')}) was interrupted: re-enqueued")
 
-    datasets = {t.name: ensure_dataset(t) for t in tasks}
-    meta.update({"trials": opts.trials, "workers": opts.workers})
-    overrides = {**space.overrides, **opts.overrides}
+    root = Path(meta["storage_path"]) / "datasets" if meta.get("storage_path") else None
+    datasets = {t.name: ensure_dataset(t, root) for t in tasks}
+    meta.update({"trials": opts.trials, "workers": opts.workers, "device": device, "gpus_per_trial": gpus})
+    overrides = {**space.overrides, **opts.overrides, "train.device": device}
     with tracking.run("mdd-sweep", run_name=f"sweep {opts.domain}", run_id=meta.get("mlflow_run_id"),
                       params={"domain": opts.domain, "trials": opts.trials, "profile": space.profile,
                               "seeds": opts.seeds, "space": space.source, "workers": opts.workers},
@@ -286,21 +418,28 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         meta["mlflow_run_id"] = parent.run_id
         _write_meta(opts.out, meta)
         reporter = LocalReporter(study)
-        cpus, gpus = max(1, profile_cfg.train.threads), profile_cfg.train.gpus
-        executor: Executor = (RayExecutor(opts, storage, meta["study_name"], cpus, gpus) if opts.use_ray
+        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], cpus, gpus) if cluster is not None
                               else InProcessExecutor(reporter))
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
         try:
             _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, echo,
-                   profile_cfg)
+                   profile_cfg, Path(meta["work_root"]))
         finally:
             executor.shutdown()
         _summary_metrics(study, parent)
     return study
 
 
+def _requeue(study: optuna.Study, t) -> None:
+    """Enqueue ``t``'s schedule again, to continue from its checkpoints in its directory."""
+    attrs = {k: v for k, v in t.user_attrs.items() if k in ("reference", "schedule")}
+    attrs["resume_dir"] = t.user_attrs.get("work_dir", "")
+    attrs["requeues"] = int(t.user_attrs.get("requeues", 0)) + 1
+    study.enqueue_trial(t.params, user_attrs=attrs)
+
+
 def _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, echo,
-           profile_cfg) -> None:
+           profile_cfg, work_root: Path) -> None:
     """Keep ``opts.workers`` trials in flight until ``opts.trials`` have finished."""
     tasks = [t.name for t in opts.domain_tasks()]
     resamples = 0
@@ -335,7 +474,7 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
                 study.tell(trial, done.value)
                 echo(f"trial {trial.number:>3} {str(schedule):<24} duplicate of trial {done.number}: {done.value:6.1f}")
                 continue
-            work_dir = trial.user_attrs.get("resume_dir") or str((opts.out / "trials" / f"{trial.number:04d}").resolve())
+            work_dir = trial.user_attrs.get("resume_dir") or str(work_root / f"{trial.number:04d}")
             trial.set_user_attr("work_dir", work_dir)
             spec = TrialSpec(number=trial.number, schedule=str(schedule), tasks=tasks, datasets=datasets,
                              profile=space.profile, overrides=overrides, seeds=list(range(opts.seeds)),
@@ -385,6 +524,15 @@ def _completed_schedule(study, schedule: str):
 
 
 def _record(study, trial, schedule: str, outcome, echo) -> None:
+    if isinstance(outcome, WorkerLost) and int(trial.user_attrs.get("requeues", 0)) < MAX_REQUEUES:
+        # Not the schedule's fault: the trial is failed, not counted, and its schedule runs again
+        # from its checkpoints (Optuna's heartbeat, which would do this, does not work with ask/tell).
+        trial.set_user_attr("error", str(outcome)[:2000])
+        trial.set_user_attr("interrupted", True)
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        _requeue(study, study.get_trials(deepcopy=False)[trial.number])
+        echo(f"trial {trial.number:>3} {schedule:<24} lost its worker ({str(outcome)[:120]}): re-enqueued")
+        return
     if isinstance(outcome, BaseException):
         trial.set_user_attr("error", f"{outcome.__class__.__name__}: {outcome}"[:2000])
         study.tell(trial, state=optuna.trial.TrialState.FAIL)

@@ -2,13 +2,18 @@
 
 Training runs in rungs (``stop_after``); between rungs a short evaluation feeds the pruner,
 so hopeless schedules stop early and the full budget goes to promising ones. Each (task, seed)
-trains in its own run directory, so a retried or resumed trial continues from its checkpoints.
+trains in its own run directory, so a retried or resumed trial continues from its checkpoints,
+and in the MLflow run its first attempt opened (``trial.json``). Every attempt appends a line to
+``attempts.log`` in the trial's directory: the node and process it ran in, and the step each
+task's training continued from.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import socket
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -19,7 +24,7 @@ import numpy as np
 
 from mdd import checkpoint, tracking
 from mdd.config import resolve
-from mdd.data import loaders
+from mdd.data.defaults import DatasetRef
 from mdd.evaluate import evaluate
 from mdd.report.figures import schedule_diagram
 from mdd.schedule import Schedule
@@ -37,7 +42,7 @@ class TrialSpec:
     number: int
     schedule: str
     tasks: list[str]
-    datasets: dict[str, str]
+    datasets: dict[str, DatasetRef]
     profile: str
     overrides: dict = field(default_factory=dict)
     seeds: list[int] = field(default_factory=lambda: [0])
@@ -82,18 +87,69 @@ def _summaries(per_task: dict[str, list[float]]) -> tuple[float, float, dict[str
     return float(np.mean(means)), se, scores
 
 
+TRIAL_FILE = "trial.json"
+ATTEMPTS_FILE = "attempts.log"
+
+
+def _node() -> str:
+    """The Ray node this process runs on (its id), else the host name."""
+    try:
+        import ray
+
+        if ray.is_initialized():
+            return ray.get_runtime_context().get_node_id()
+    except Exception:
+        pass
+    return socket.gethostname()
+
+
+class _Attempt:
+    """This attempt's line-per-event log in the trial's directory (appended, never rewritten)."""
+
+    def __init__(self, work: Path, number: int):
+        work.mkdir(parents=True, exist_ok=True)
+        self.path = work / ATTEMPTS_FILE
+        previous = self.path.read_text().count("attempt ") if self.path.exists() else 0
+        self.n = previous + 1
+        self.log(f"attempt {self.n} trial {number} node {_node()} host {socket.gethostname()} pid {os.getpid()}")
+
+    def log(self, line: str) -> None:
+        with open(self.path, "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {line}\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _trial_run_id(work: Path) -> str | None:
+    path = work / TRIAL_FILE
+    return json.loads(path.read_text()).get("mlflow_run_id") if path.exists() else None
+
+
+def _save_trial_run_id(work: Path, run_id: str | None) -> None:
+    if run_id:
+        tmp = work / (TRIAL_FILE + ".partial")
+        tmp.write_text(json.dumps({"mlflow_run_id": run_id}))
+        os.replace(tmp, work / TRIAL_FILE)
+
+
+def _checkpoint_step(run_dir: Path) -> int | None:
+    path = run_dir / checkpoint.NAME
+    return int(checkpoint.load(path)["step"]) if path.exists() else None
+
+
 def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
     start = time.perf_counter()
     schedule = Schedule.parse(spec.schedule)
     tasks = [get_task(name) for name in spec.tasks]
     for task in tasks:
         task.validate_schedule(schedule)
-    datasets = {t.name: loaders.load_dataset(spec.datasets[t.name], t) for t in tasks}
+    work = Path(spec.work_dir)
+    attempt = _Attempt(work, spec.number)
+    datasets = {t.name: spec.datasets[t.name].open(t) for t in tasks}
     cfgs = {(t.name, seed): resolve(spec.profile, t.overrides_for(spec.profile), {**spec.overrides, "train.seed": seed})
             for t in tasks for seed in spec.seeds}
     total = next(iter(cfgs.values())).train.steps
     stops = rung_steps(total, spec.rungs)
-    work = Path(spec.work_dir)
     params = {"trial": spec.number, "schedule": str(schedule), "jumps": json.dumps(list(schedule.jumps)),
               "horizon": schedule.horizon, "span": schedule.span, "profile": spec.profile,
               "seeds": json.dumps(spec.seeds), "tasks": ",".join(spec.tasks), "rungs": len(stops),
@@ -110,23 +166,33 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
                 per_task[t.name].extend(res.normalized)
         return per_task
 
+    run_id = _trial_run_id(work)  # a retried attempt continues the run its first attempt opened
     with tracking.run(spec.experiment, run_name=f"trial {spec.number} {schedule}", params=params, tags=tags,
-                      parent_run_id=spec.parent_run_id, enabled=spec.track) as trial_run:
-        with tempfile.TemporaryDirectory() as tmp:
-            for fig in schedule_diagram({str(schedule): schedule}, Path(tmp) / "schedule"):
-                trial_run.artifact(str(fig))
+                      parent_run_id=spec.parent_run_id, enabled=spec.track, run_id=run_id) as trial_run:
+        _save_trial_run_id(work, trial_run.run_id)
+        if run_id is None:
+            with tempfile.TemporaryDirectory() as tmp:
+                for fig in schedule_diagram({str(schedule): schedule}, Path(tmp) / "schedule"):
+                    trial_run.artifact(str(fig))
         for rung, stop in enumerate(stops):
             for t in tasks:
                 for seed in spec.seeds:
                     run_dir = work / t.name / f"seed{seed}"
+                    resumed = _checkpoint_step(run_dir)
+                    if resumed is not None and resumed >= stop:
+                        continue  # this rung's training was done by an earlier attempt
+                    attempt.log(f"train {t.name} seed{seed}: " +
+                                (f"resumed from step {resumed}" if resumed is not None else "from step 0") +
+                                f" to step {stop}")
                     train(t, schedule, cfgs[(t.name, seed)], datasets[t.name], run_dir,
-                          resume=(run_dir / checkpoint.NAME).exists(), profile=spec.profile,
-                          dataset_source=spec.datasets[t.name], progress=False, track=spec.track,
+                          resume=resumed is not None, profile=spec.profile,
+                          dataset_source=spec.datasets[t.name].path, progress=False, track=spec.track,
                           stop_after=stop, experiment=spec.experiment, parent_run_id=trial_run.run_id,
                           extra_tags={"mdd.trial": str(spec.number), "mdd.seed": str(seed)})
             if rung == len(stops) - 1:
                 break
             value, se, scores = _summaries(evaluate_all(spec.rung_episodes))
+            attempt.log(f"rung {rung + 1} at step {stop}: {value:.2f}")
             trial_run.metrics({"rung/score": value}, step=stop)
             if reporter is not None and reporter.report(spec.number, value, rung):
                 seconds = time.perf_counter() - start
@@ -141,5 +207,6 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
             metrics[f"score_se/{name}"] = s["se"]
         trial_run.metrics(metrics, step=total)
         trial_run.tags({"mdd.state": "complete"})
+        attempt.log(f"complete: {value:.2f} ± {se:.2f} ({seconds:.0f} s)")
         return TrialResult(spec.number, str(schedule), False, value, se, scores, len(stops) - 1, seconds,
                            trial_run.run_id)

@@ -111,7 +111,9 @@ class Task(ABC):
         return dict(self.profile_overrides.get(profile, {}))
 
     def default_dataset_path(self):
-        return data_dir() / "datasets" / f"{self.name}.hdf5"
+        from mdd.data.defaults import default_path
+
+        return default_path(self)
 
     def check_trainable(self, ds: Dataset, schedule: Schedule) -> None:
         """Reject, naming the task, a dataset that ``schedule`` cannot be trained on."""
