@@ -3,7 +3,7 @@
     python benchmarks/bench_core.py                      # DV's paper config, state dims 4 and 60
     python benchmarks/bench_core.py --vs-dv --dv-src ../dvscratch --dv-python ../dvvenv/bin/python
     python benchmarks/bench_core.py --profile cpu --state-dims 60 --set plan.solver=dpm++2m
-    python benchmarks/bench_core.py --set train.device=cuda --set plan.num_envs=50
+    python benchmarks/bench_core.py --device cuda --set plan.num_envs=50
 
 For each figure: the milliseconds after warm-up (and compilation), the FLOPs of one call
 counted from the shapes (torch.utils.flop_counter on an eager fp32 copy of the same call), the
@@ -36,7 +36,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm.auto import tqdm
 
-from mdd import accel
+from mdd import accel, device as devices
 from mdd.config import parse_set_args, resolve
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
@@ -116,7 +116,7 @@ def count_flops(fn) -> int:
 def build(profile: str, overrides: dict, state_dim: int, act_dim: int, schedule: str) -> tuple[Trainer, MCSSPlanner]:
     cfg = resolve(profile, overrides=overrides)
     trainer = Trainer(_BenchTask(), Schedule.parse(schedule), cfg, random_dataset(20_000, state_dim, act_dim))
-    return trainer, MCSSPlanner(trainer.agent, trainer.normalizer, device=cfg.train.device)
+    return trainer, MCSSPlanner(trainer.agent, trainer.normalizer, device=trainer.cfg.train.device)
 
 
 class Bench:
@@ -212,6 +212,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=5, help="rounds of timing, mdd and DV interleaved")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--set", action="append", default=[])
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (auto: CUDA when torch sees a GPU)")
     p.add_argument("--vs-dv", action="store_true", help="also time DV's own code (needs --dv-src)")
     p.add_argument("--dv-src", default=os.environ.get("DV_SRC"), help="scratch folder holding DV's cleandiffuser/")
     p.add_argument("--dv-python", default=sys.executable, help="interpreter of the venv DV runs in")
@@ -221,8 +222,8 @@ def main() -> None:
         p.error("--vs-dv needs --dv-src (or DV_SRC): see ../shared/peers/README.md")
 
     torch.set_num_threads(args.threads)
-    overrides = {"train.threads": args.threads, **parse_set_args(args.set)}
-    device = resolve(args.profile, overrides=overrides).train.device
+    overrides = {"train.threads": args.threads, "train.device": args.device, **parse_set_args(args.set)}
+    device = devices.resolve(resolve(args.profile, overrides=overrides).train.device)
     benches = [Bench(args.profile, overrides, dim, args.envs) for dim in args.state_dims]
     for bench in benches:  # compile and warm up before the first round
         bench.time_round(repeats=2)

@@ -1,0 +1,117 @@
+"""GPU check, one prepared script (under 5 minutes on one GPU): does everything run on CUDA, and how fast.
+
+    python benchmarks/gpu_check.py [--device cuda:0] [--rounds 3] [--json gpu_check.json]
+
+1. The smoke profile's train + evaluate on maze2d-umaze through mdd's own entry points
+   (``train``, ``evaluate``), with ``--device``; then every parameter and buffer of the trained
+   networks (a Trainer after one step, and the checkpoint's run) and of the evaluating networks
+   (the policy ``evaluate`` loads) is asserted to be on that CUDA device.
+2. ``bench_core.py`` at the paper profile (bf16, compiled) on the same device: a training
+   iteration and an MCSS decision at state dims 4 and 60.
+
+Prints one table (check, result); exit 1 if a check fails, 2 where there is no CUDA device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+
+
+def _on(nets, want: torch.device) -> list[str]:
+    from mdd.device import of_module
+
+    return [f"{type(n).__name__} on {sorted(of_module(n))}" for n in nets
+            if any(torch.device(d) != want for d in of_module(n))]
+
+
+def _agent_nets(agent) -> list:
+    return [agent.planner, agent.critic, agent.invdyn, agent.planner_ema.model, agent.invdyn_ema.model]
+
+
+def device_checks(spec: str, work: Path) -> list[tuple[str, str, bool]]:
+    from mdd.config import resolve
+    from mdd.evaluate import evaluate, load_policy
+    from mdd.tasks import get_task
+    from mdd.train import Trainer, train
+
+    want = torch.device(spec)
+    if want.type == "cuda" and want.index is None:
+        want = torch.device("cuda", torch.cuda.current_device())
+    task = get_task("maze2d-umaze")
+    ds = task.generate_dataset(3000, seed=1, progress=False)
+    cfg = resolve("smoke", task.overrides_for("smoke"), {"train.device": spec})
+    rows = []
+    trainer = Trainer(task, task.dv_schedule, cfg, ds)
+    trainer.train_step()
+    off = _on(_agent_nets(trainer.agent), want) + [f"window tensors on {trainer.windows.obs.device}"] * (
+        trainer.windows.obs.device != want)
+    rows.append(("training networks and data on " + str(want), "; ".join(off) or "all", not off))
+    start = time.perf_counter()
+    run = work / "run"
+    train(task, task.dv_schedule, cfg, ds, run, track=False, progress=False)
+    result = evaluate(run, 4, num_envs=4, progress=False, track=False)
+    rows.append(("smoke train + evaluate", f"{result.summary()} in {time.perf_counter() - start:.0f} s", True))
+    policy, state, run_cfg = load_policy(run)
+    off = _on(_agent_nets(policy.agent), want)
+    rows.append(("evaluating networks on " + str(want), "; ".join(off) or "all", not off))
+    rows.append(("checkpoint's train.device", run_cfg.train.device, run_cfg.train.device == spec))
+    return rows
+
+
+def bench(spec: str, rounds: int, work: Path) -> tuple[str, bool]:
+    out = work / "bench_core.json"
+    cmd = [sys.executable, str(HERE / "bench_core.py"), "--profile", "paper", "--device", spec, "--rounds", str(rounds),
+           "--repeats", "10", "--set", "train.precision=bf16", "--set", "plan.precision=bf16", "--json", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    if proc.returncode != 0:
+        return f"bench_core failed: {proc.stderr.strip().splitlines()[-1:]}", False
+    data = json.loads(out.read_text())
+    cells = [f"{r['state_dim']}-dim: iteration {r['iteration_ms']:.1f} ms, decision {r['decision_ms']:.1f} ms"
+             for r in data["rows"]]
+    return f"{data['machine']}; " + "; ".join(cells), True
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args()
+    from mdd import device
+    from mdd.errors import MddError
+
+    try:
+        spec = device.resolve(args.device)
+    except MddError as exc:
+        print(f"gpu_check: {exc}", file=sys.stderr)
+        return 2
+    if not spec.startswith("cuda"):
+        print(f"gpu_check: device {args.device!r} is not a CUDA device here", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        os.environ["MDD_DATA_DIR"] = str(work / "data")
+        rows = device_checks(spec, work)
+        text, ok = bench(spec, args.rounds, work)
+        rows.append(("bench_core, paper profile, bf16, compiled", text, ok))
+    print("| check | result | pass |\n|---|---|---|")
+    for name, result, ok in rows:
+        print(f"| {name} | {result} | {'yes' if ok else 'NO'} |")
+    if args.json:
+        args.json.write_text(json.dumps([{"check": n, "result": r, "pass": ok} for n, r, ok in rows], indent=2))
+    return 0 if all(ok for *_, ok in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
