@@ -142,11 +142,11 @@ class RayCluster:
     started here (Ray's ``address="local"``, so a stale ``ray_current_cluster`` file of a cluster
     that is gone is never joined)."""
 
-    def __init__(self, address: str | None, num_cpus: int):
+    def __init__(self, address: str | None, num_cpus: int, threads: int):
         import ray
 
         self.ray, self.address = ray, address or os.environ.get("RAY_ADDRESS") or None
-        env = {"MLFLOW_TRACKING_URI": tracking_uri(), "PYTHONWARNINGS": "ignore"}
+        env = {"MLFLOW_TRACKING_URI": tracking_uri(), "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": str(threads)}
         if not self.address:  # this machine's data directory is the workers' too
             env["MDD_DATA_DIR"] = str(data_dir())
         kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env}, "include_dashboard": False,
@@ -250,8 +250,7 @@ class RayExecutor:
         # The reporter talks to the study's storage, which lives beside the driver.
         self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name)
-        self.remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=2)(_remote_trial).options(
-            runtime_env={"env_vars": {"OMP_NUM_THREADS": str(cpus)}})
+        self.remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=2)(_remote_trial)
         self.refs: dict[Any, int] = {}
 
     def submit(self, spec: TrialSpec) -> None:
@@ -370,7 +369,7 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         raise ConfigError("--trials, --workers and --seeds must be >= 1")
     profile_cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **opts.overrides})
     cpus = max(1, profile_cfg.train.threads)
-    cluster = RayCluster(opts.address, max(opts.workers * cpus, os.cpu_count() or 1)) if opts.use_ray else None
+    cluster = RayCluster(opts.address, max(opts.workers * cpus, os.cpu_count() or 1), cpus) if opts.use_ray else None
     try:
         if cluster is not None:
             check_cluster(opts, cluster)

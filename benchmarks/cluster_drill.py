@@ -1,0 +1,392 @@
+"""Cluster drill: a sweep across two Ray nodes survives losing one, with nothing lost or repeated.
+
+    sudo python benchmarks/cluster_drill.py [--keep] [--json drill.json]
+
+Real parts, all on this machine (root is needed for ``unshare -m`` and to run PostgreSQL as
+its own user): a PostgreSQL 15 server (``initdb``/``pg_ctl`` as ``postgres``) holding the Optuna
+study and the MLflow backend store, an ``mlflow server`` proxying artifacts, a Ray head
+(``ray start --head``) and a worker node (``ray start --address``) as separate processes. The
+worker node runs in its own mount namespace with an empty tmpfs over the driver's directory
+(its working, data and output directories), so only ``--storage-path`` is common to both
+nodes, and a path that exists only on the driver fails loudly.
+
+The drill:
+1. a sweep on the two nodes with the default SQLite study is refused (exit 2, one line);
+2. a 4-trial smoke sweep (2 workers, longer training so there is a middle to kill it in)
+   runs with trials on both nodes;
+3. once a trial on the worker node has written a checkpoint mid-training, every process of
+   the worker node (raylet, workers, agents) gets SIGKILL; a replacement worker node starts the
+   same way;
+4. pass: the sweep exits 0 with its table; every trial COMPLETE exactly once in Optuna; exactly
+   one MLflow trial run per trial and one training run per trial, task and seed on the server;
+   the killed trial's attempts.log shows a second attempt resuming from the checkpoint step it
+   was killed after; no training step up to there was logged twice. Exit 1 naming the first
+   check that fails.
+
+Takes about 3-4 minutes on 2 cores. ``.ci/run`` runs it after the test suite.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+TRIALS, STEPS, CHECKPOINT_EVERY = 4, 3000, 250
+SWEEP = ["maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze", "--rungs", "1", "--seed", "3",
+         "--set", f"train.steps={STEPS}", "--set", f"train.checkpoint_every={CHECKPOINT_EVERY}",
+         "--set", "train.log_every=50", "--set", "eval.episodes=4"]
+
+
+class DrillFailed(Exception):
+    pass
+
+
+def check(ok: bool, what: str) -> None:
+    print(f"  [{'pass' if ok else 'FAIL'}] {what}", flush=True)
+    if not ok:
+        raise DrillFailed(what)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(what: str, ready, timeout: float, every: float = 0.5):
+    end = time.time() + timeout
+    while time.time() < end:
+        value = ready()
+        if value:
+            return value
+        time.sleep(every)
+    raise DrillFailed(f"{what}: not within {timeout:.0f} s")
+
+
+class Drill:
+    def __init__(self, root: Path):
+        self.root = root
+        self.driver = root / "driver"  # the driver's working, data and output directories
+        self.shared = root / "shared"  # --storage-path: what every node mounts
+        for d in (self.driver, self.shared):
+            d.mkdir(parents=True)
+        self.procs: list[subprocess.Popen] = []
+        self.env = {**os.environ, "RAY_TMPDIR": str(root / "ray"), "PYTHONWARNINGS": "ignore",
+                    "RAY_USAGE_STATS_ENABLED": "0", "RAY_health_check_period_ms": "1000",
+                    "RAY_health_check_failure_threshold": "5"}
+        self.env.pop("RAY_ADDRESS", None)
+        (root / "ray").mkdir()
+        self.workers: list[subprocess.Popen] = []
+
+    def log(self, name: str):
+        return open(self.root / f"{name}.log", "ab")
+
+    # -- services ---------------------------------------------------------------------------
+    def postgres(self) -> str:
+        bins = sorted(glob.glob("/usr/lib/postgresql/*/bin"))
+        if not bins:
+            raise DrillFailed("PostgreSQL server binaries (initdb, pg_ctl) not found under /usr/lib/postgresql")
+        pg, data, port = Path(bins[-1]), self.root / "pg", free_port()
+        data.mkdir()
+        shutil.chown(data, "postgres", "postgres")
+        as_pg = ["runuser", "-u", "postgres", "--"]
+        subprocess.run(as_pg + [str(pg / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"],
+                       check=True, capture_output=True)
+        subprocess.run(as_pg + [str(pg / "pg_ctl"), "-D", str(data), "-l", str(data / "server.log"), "-w", "-o",
+                                f"-p {port} -k {data} -c listen_addresses=127.0.0.1", "start"],
+                       check=True, capture_output=True)
+        self.pg_stop = as_pg + [str(pg / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]
+        for db in ("optuna", "mlflow"):
+            subprocess.run(as_pg + [str(pg / "createdb"), "-h", "127.0.0.1", "-p", str(port), db], check=True)
+        return f"postgresql+psycopg://postgres@127.0.0.1:{port}"  # psycopg 3, whatever SQLAlchemy defaults to
+
+    def mlflow_server(self, pg: str) -> str:
+        port = free_port()
+        proc = subprocess.Popen([str(BIN / "mlflow"), "server", "--backend-store-uri", f"{pg}/mlflow",
+                                 "--artifacts-destination", str(self.root / "mlartifacts"), "--serve-artifacts",
+                                 "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
+                                env=self.env, stdout=self.log("mlflow"), stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        self.procs.append(proc)
+        url = f"http://127.0.0.1:{port}"
+
+        def healthy():
+            import urllib.request
+
+            if proc.poll() is not None:
+                raise DrillFailed(f"mlflow server exited ({self.root / 'mlflow.log'})")
+            try:
+                return urllib.request.urlopen(f"{url}/health", timeout=2).status == 200
+            except OSError:
+                return False
+
+        wait_for("mlflow server", healthy, 120)
+        return url
+
+    def ray_head(self) -> str:
+        port = free_port()
+        subprocess.run([str(BIN / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                        "--num-cpus", "1", "--include-dashboard", "false", "--disable-usage-stats",
+                        *self._agent_ports()],
+                       env={**self.env, "MDD_DATA_DIR": str(self.driver / "data")}, check=True,
+                       stdout=self.log("ray-head"), stderr=subprocess.STDOUT)
+        return f"127.0.0.1:{port}"
+
+    @staticmethod
+    def _agent_ports() -> list[str]:
+        # two nodes on one machine: every per-node port must differ
+        return ["--dashboard-agent-listen-port", str(free_port()), "--dashboard-agent-grpc-port", str(free_port()),
+                "--runtime-env-agent-port", str(free_port()), "--metrics-export-port", str(free_port()),
+                "--node-manager-port", str(free_port()), "--object-manager-port", str(free_port())]
+
+    def ray_worker(self, address: str, n: int) -> subprocess.Popen:
+        """A worker node in its own mount namespace, the driver's directory an empty tmpfs there."""
+        data = self.root / f"worker{n}-data"  # the node's own disk
+        data.mkdir()
+        ports = " ".join(self._agent_ports())
+        script = (f"mount --make-rprivate / && mount -t tmpfs drill-hidden {self.driver} && "
+                  f"test -z \"$(ls -A {self.driver})\" && cd / && "
+                  f"exec {BIN / 'ray'} start --address {address} --node-ip-address 127.0.0.1 --num-cpus 1 "
+                  f"--disable-usage-stats --block {ports}")
+        proc = subprocess.Popen(["unshare", "-m", "bash", "-c", script],
+                                env={**self.env, "MDD_DATA_DIR": str(data)}, stdout=self.log(f"ray-worker{n}"),
+                                stderr=subprocess.STDOUT, start_new_session=True)
+        self.workers.append(proc)
+        return proc
+
+    def nodes_alive(self, address: str) -> int:
+        code = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False, configure_logging=False); "
+                "print(sum(n['Alive'] for n in ray.nodes()))")
+        out = subprocess.run([sys.executable, "-c", code, address], env=self.env, capture_output=True, text=True,
+                             timeout=60)
+        return int(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else 0
+
+    def namespace_pids(self, proc: subprocess.Popen) -> list[int]:
+        """Every process in ``proc``'s mount namespace: all of that worker node."""
+        try:
+            ns = os.readlink(f"/proc/{proc.pid}/ns/mnt")
+        except OSError:
+            return []
+        pids = []
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    if os.readlink(f"/proc/{entry}/ns/mnt") == ns:
+                        pids.append(int(entry))
+                except OSError:
+                    pass
+        return pids
+
+    def sweep(self, address: str, storage: str | None, tracking: str | None, out: str, extra=()) -> subprocess.Popen:
+        env = {**self.env, "MDD_DATA_DIR": str(self.driver / "data")}
+        if tracking:
+            env["MLFLOW_TRACKING_URI"] = tracking
+        cmd = [str(BIN / "mdd-sweep"), *SWEEP, "--address", address, "--out", str(self.driver / out), *extra]
+        if storage:
+            cmd += ["--storage", storage]
+        return subprocess.Popen(cmd, cwd=self.driver, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True)
+
+    def teardown(self) -> None:
+        subprocess.run([str(BIN / "ray"), "stop", "--force"], env=self.env, capture_output=True)
+        for proc in self.workers + self.procs:
+            for pid in self.namespace_pids(proc) if proc in self.workers else [proc.pid]:
+                try:
+                    os.killpg(pid, signal.SIGKILL) if proc in self.procs else os.kill(pid, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    pass
+        if getattr(self, "pg_stop", None):
+            subprocess.run(self.pg_stop, capture_output=True)
+
+
+def trial_dirs(shared: Path) -> list[Path]:
+    return sorted(Path(p) for p in glob.glob(str(shared / "trials" / "*" / "[0-9][0-9][0-9][0-9]")))
+
+
+def attempts(trial: Path) -> list[str]:
+    path = trial / "attempts.log"
+    return path.read_text().splitlines() if path.exists() else []
+
+
+def checkpoint_step(trial: Path) -> int | None:
+    from mdd import checkpoint
+
+    path = trial / "maze2d-umaze" / "seed0" / checkpoint.NAME
+    try:
+        return int(checkpoint.load(path)["step"])
+    except Exception:
+        return None
+
+
+def last_pid(trial: Path) -> int | None:
+    heads = [line for line in attempts(trial) if " attempt " in line]
+    return int(heads[-1].split(" pid ")[1].split()[0]) if heads else None
+
+
+def counts(storage: str, tracking: str) -> dict:
+    """Optuna trials by state and MLflow runs by kind and status, as the stores hold them now."""
+    import optuna
+    from mlflow.tracking import MlflowClient
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.load_study(study_name="mdd-maze2d", storage=storage)
+    trials: dict[str, int] = {}
+    for t in study.trials:
+        key = "RESAMPLED" if "constraint" in t.user_attrs else t.state.name
+        trials[key] = trials.get(key, 0) + 1
+    client = MlflowClient(tracking_uri=tracking)
+    runs: dict[str, int] = {}
+    for r in client.search_runs([client.get_experiment_by_name("mdd-sweep").experiment_id], max_results=1000):
+        kind = r.data.tags.get("mdd.kind") or ("training" if r.data.tags.get("mdd.task") else "other")
+        runs[f"{kind} {r.info.status}"] = runs.get(f"{kind} {r.info.status}", 0) + 1
+    return {"optuna_trials": trials, "mlflow_runs": runs}
+
+
+def run(args) -> dict:
+    if os.geteuid() != 0:
+        raise DrillFailed("the drill needs root (unshare -m, PostgreSQL as the postgres user)")
+    root = Path(tempfile.mkdtemp(prefix="mdrl"))  # short: Ray's socket paths live under it
+    os.chmod(root, 0o755)
+    drill = Drill(root)
+    report: dict = {"root": str(root)}
+    t0 = time.time()
+    try:
+        print(f"drill in {root}", flush=True)
+        pg = drill.postgres()
+        tracking = drill.mlflow_server(pg)
+        address = drill.ray_head()
+        first = drill.ray_worker(address, 1)
+        wait_for("2 Ray nodes", lambda: drill.nodes_alive(address) == 2, 90, every=2)
+        print(f"services up in {time.time() - t0:.0f} s: PostgreSQL, mlflow server {tracking}, Ray head {address}, "
+              "worker node 1 (own mount namespace)", flush=True)
+
+        print("1. a two-node sweep on the default SQLite study", flush=True)
+        refused = drill.sweep(address, None, tracking, "refused", ["--trials", "1"])
+        out, _ = refused.communicate(timeout=120)
+        lines = [line for line in out.strip().splitlines() if line.strip()]
+        check(refused.returncode == 2 and len(lines) == 1 and "--storage" in lines[-1],
+              f"refused before any trial, exit {refused.returncode}: {lines[-1] if lines else ''}")
+        check(not (drill.driver / "refused" / "sweep.json").exists(), "nothing written for the refused sweep")
+
+        print(f"2. {TRIALS} trials, 2 workers, on both nodes", flush=True)
+        proc = drill.sweep(address, f"{pg}/optuna", tracking, "sweep",
+                           ["--trials", str(TRIALS), "--workers", "2", "--storage-path", str(drill.shared)])
+        output: list[str] = []
+        import threading
+
+        reader = threading.Thread(target=lambda: output.extend(iter(proc.stdout.readline, "")), daemon=True)
+        reader.start()
+
+        def worker_trial_mid_training():
+            if proc.poll() is not None:
+                raise DrillFailed("the sweep ended before a trial on the worker node was mid-training:\n"
+                                  + "".join(output[-20:]))
+            on_worker = set(drill.namespace_pids(first))
+            for trial in trial_dirs(drill.shared):
+                step = checkpoint_step(trial)
+                if last_pid(trial) in on_worker and step is not None and CHECKPOINT_EVERY <= step < STEPS // 2:
+                    return trial, step
+            return None
+
+        victim, seen_step = wait_for("a trial mid-training on the worker node", worker_trial_mid_training, 300, 0.2)
+        pids = drill.namespace_pids(first)
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        first.wait(timeout=30)
+        killed_at = checkpoint_step(victim)  # its last checkpoint, final now
+        before = counts(f"{pg}/optuna", tracking)
+        print(f"3. SIGKILL to all {len(pids)} processes of worker node 1 while trial {victim.name} trained "
+              f"(checkpoint at step {killed_at}); at the kill: {before}; starting worker node 2", flush=True)
+        drill.ray_worker(address, 2)
+        try:
+            proc.wait(timeout=600)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise DrillFailed("the sweep did not finish within 10 minutes of the kill")
+        reader.join(timeout=10)
+        text = "".join(output)
+        (root / "sweep.out").write_text(text)
+        report.update(victim=victim.name, killed_at_step=killed_at, seen_step=seen_step, processes_killed=len(pids),
+                      at_kill=before)
+
+        print("4. checks", flush=True)
+        check(proc.returncode == 0 and "rank  schedule" in text, f"the sweep exits 0 with its table (exit {proc.returncode})")
+        import optuna
+
+        study = optuna.load_study(study_name="mdd-maze2d", storage=f"{pg}/optuna")
+        counted = [t for t in study.trials if "constraint" not in t.user_attrs]  # resampled ones never train
+        states = [t.state.name for t in counted]
+        schedules = [t.user_attrs.get("schedule") for t in counted]
+        check(states == ["COMPLETE"] * TRIALS and len(set(schedules)) == TRIALS,
+              f"every trial COMPLETE exactly once in Optuna: {dict(zip(schedules, states))}")
+        trained = [t.number for t in counted if "duplicate_of" not in t.user_attrs]
+        from mlflow.tracking import MlflowClient
+
+        client = MlflowClient(tracking_uri=tracking)
+        exp = client.get_experiment_by_name("mdd-sweep")
+        runs = client.search_runs([exp.experiment_id], max_results=1000)
+        trial_runs = [r for r in runs if r.data.tags.get("mdd.kind") == "trial"]
+        train_runs = [r for r in runs if r.data.tags.get("mdd.task") and r.data.tags.get("mdd.trial")]
+        per_trial = {n: sum(r.data.tags.get("mdd.trial") == str(n) for r in trial_runs) for n in trained}
+        per_train = {n: sum(r.data.tags.get("mdd.trial") == str(n) for r in train_runs) for n in trained}
+        check(all(v == 1 for v in per_trial.values()), f"one MLflow trial run per trial: {per_trial}")
+        check(all(v == 1 for v in per_train.values()), f"one MLflow training run per trial, task and seed: {per_train}")
+        check(all(r.info.status == "FINISHED" for r in trial_runs + train_runs), "every MLflow run FINISHED")
+        lines = attempts(victim)
+        heads = [line for line in lines if " attempt " in line]
+        resumes = [line for line in lines if "resumed from step" in line]
+        print("     " + "\n     ".join(lines), flush=True)
+        check(len(heads) == 2, f"trial {victim.name} ran twice (killed, then retried by Ray): {len(heads)} attempts")
+        check(any(f"resumed from step {killed_at} " in line for line in resumes),
+              f"its second attempt resumed from its last checkpoint, step {killed_at}")
+        number = int(victim.name)
+        run_ids = [r.info.run_id for r in train_runs if r.data.tags.get("mdd.trial") == str(number)]
+        history = client.get_metric_history(run_ids[0], "loss/planner")
+        steps = [m.step for m in history]
+        repeated = sorted({s for s in steps if s <= killed_at and steps.count(s) > 1})
+        check(not repeated and max(steps) == STEPS, f"no step up to {killed_at} logged twice (repeated: {repeated}); "
+              f"training reached step {max(steps)}")
+        after = counts(f"{pg}/optuna", tracking)
+        print(f"     after the sweep: {after}", flush=True)
+        report.update(passed=True, after=after, trials=states, mlflow_trial_runs=per_trial, mlflow_training_runs=per_train,
+                      attempts=lines, seconds=round(time.time() - t0), table=text[text.index("rank  schedule"):])
+        print(text[text.index("rank  schedule"):], flush=True)
+        print(f"drill passed in {time.time() - t0:.0f} s", flush=True)
+        return report
+    finally:
+        drill.teardown()
+        if not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--keep", action="store_true", help="keep the drill's folder (logs, stores) for a look")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args()
+    try:
+        report = run(args)
+    except DrillFailed as exc:
+        print(f"cluster drill FAILED: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

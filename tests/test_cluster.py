@@ -1,0 +1,203 @@
+"""The multi-node path, on one machine: store checks, datasets by content, retried trials, lost workers.
+
+The whole cluster (PostgreSQL, an mlflow server, two Ray nodes in separate mount namespaces, a
+node killed mid-trial) is benchmarks/cluster_drill.py, which .ci/run runs after this suite.
+"""
+
+import json
+from pathlib import Path
+
+import optuna
+import pytest
+
+from mdd.cli import resolve_dataset, sweep_main
+from mdd.data import storage
+from mdd.data.defaults import DatasetRef
+from mdd.errors import ConfigError, DatasetError
+from mdd.sweep import runner
+from mdd.sweep.runner import SweepOptions, WorkerLost, check_cluster, run_sweep
+from mdd.sweep.space import space_for
+from mdd.sweep.trial import ATTEMPTS_FILE, TrialSpec, run_trial
+from mdd.tasks import get_task
+
+from test_sweep import ensure, options
+
+
+class FakeCluster:
+    def __init__(self, nodes=2, unreached=()):
+        self._nodes, self._unreached = nodes, list(unreached)
+
+    def nodes(self):
+        return [{"NodeID": f"n{i}", "Alive": True} for i in range(self._nodes)]
+
+    def unreached(self, path):
+        assert Path(path).exists()  # the driver wrote the probe where it asks the nodes to look
+        return self._unreached
+
+
+def _opts(tmp_path, **kw):
+    kw = {"storage": "postgresql+psycopg://u@db/optuna", "storage_path": tmp_path / "shared", "track": True, **kw}
+    return SweepOptions(domain="maze2d", trials=1, space=space_for("maze2d"), out=tmp_path / "s", **kw)
+
+
+@pytest.mark.parametrize("kw, env, words", [
+    ({"storage": None}, {}, "not the default SQLite file in --out: pass --storage postgresql://"),
+    ({"storage": "sqlite:////x/study.db"}, {}, "not sqlite:////x/study.db"),
+    ({}, {"MLFLOW_TRACKING_URI": "sqlite:////x/mlflow.db"}, "set MLFLOW_TRACKING_URI=http://HOST:PORT"),
+    ({}, {"MLFLOW_TRACKING_URI": "/x/mlruns"}, "needs an MLflow server every node reaches"),
+    ({"storage_path": None}, {}, "needs --storage-path DIR"),
+])
+def test_a_multi_node_sweep_refuses_what_only_this_machine_has(tmp_path, monkeypatch, kw, env, words):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", env.get("MLFLOW_TRACKING_URI", "http://mlflow:5000"))
+    with pytest.raises(ConfigError, match=None) as err:
+        check_cluster(_opts(tmp_path, **kw), FakeCluster(2))
+    assert words in str(err.value) and "2 nodes" in str(err.value)
+
+
+def test_a_multi_node_sweep_passes_with_server_stores_and_shared_storage(tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://mlflow:5000")
+    check_cluster(_opts(tmp_path), FakeCluster(3))
+    check_cluster(_opts(tmp_path, track=False), FakeCluster(2))  # --no-mlflow needs no server
+    assert not list((tmp_path / "shared" / ".mdd-probe").iterdir())  # the probe is cleaned up
+    with pytest.raises(ConfigError, match="not visible on node"):
+        check_cluster(_opts(tmp_path), FakeCluster(2, unreached=["10.0.0.7"]))
+    check_cluster(_opts(tmp_path, storage=None, storage_path=None), FakeCluster(1))  # one node: the defaults do
+
+
+def test_a_stale_ray_current_cluster_file_is_never_joined(tmp_path, monkeypatch, capsys):
+    """After a `ray start --head` that was killed, its address file stays behind; a sweep without
+    --address still starts its own local Ray (it used to die with ValueError in ray.init)."""
+    import tempfile
+
+    ray_tmp = Path(tempfile.mkdtemp(prefix="mrt", dir="/tmp"))  # short: Ray's socket paths live under it
+    (ray_tmp / "ray").mkdir()
+    (ray_tmp / "ray" / "ray_current_cluster").write_text("127.0.0.1:1")  # nothing listens there
+    monkeypatch.setenv("RAY_TMPDIR", str(ray_tmp))
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    code = sweep_main(["maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze", "--no-mlflow", "--trials", "1",
+                       "--rungs", "1", "--out", str(tmp_path / "s")])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err[-2000:]
+    assert "15x31" in captured.out
+
+
+def test_a_dataset_is_rebuilt_where_its_path_is_missing_and_checked_by_content(tmp_path, monkeypatch):
+    task = get_task("maze2d-umaze")
+    ds, path = resolve_dataset(task, None, 2000, progress=False, root=tmp_path / "driver")
+    ref = DatasetRef.of(task, ds, path, 2000)
+    assert ref.open(task).observations.shape == ds.observations.shape
+    monkeypatch.setenv("MDD_DATA_DIR", str(tmp_path / "node"))
+    moved = DatasetRef(ref.task, str(tmp_path / "gone" / "x.hdf5"), ref.sha256, ref.size, ref.seed)
+    rebuilt = moved.open(task)  # another node: built again from (task, size, seed), the same content
+    assert storage.content_hash(rebuilt) == ref.sha256
+    assert (tmp_path / "node" / "datasets").exists()
+    with pytest.raises(DatasetError, match="content hash .* the driver's has"):
+        DatasetRef(ref.task, ref.path, "0" * 64, ref.size).open(task)
+    with pytest.raises(DatasetError, match="is not on this node: put it under the sweep's --storage-path"):
+        DatasetRef(ref.task, str(tmp_path / "gone.hdf5"), ref.sha256, 0).open(task)
+
+
+def test_a_retried_trial_continues_its_mlflow_run_and_its_checkpoints(tmp_path, umaze_dataset_path):
+    """A worker that dies mid-trial: the retry resumes from the checkpoint, in the same MLflow runs."""
+    from mdd import tracking
+
+    task = get_task("maze2d-umaze")
+    ref = DatasetRef.of(task, storage.load(umaze_dataset_path), str(umaze_dataset_path))
+    spec = TrialSpec(number=7, schedule="15x31", tasks=[task.name], datasets={task.name: ref}, profile="smoke",
+                     overrides={"train.steps": 40, "train.checkpoint_every": 10}, rungs=2, rung_episodes=1,
+                     episodes=2, work_dir=str(tmp_path / "trial"), experiment="test-retry")
+
+    class Dies:
+        def report(self, number, value, step):
+            raise SystemExit("worker killed")  # after rung 1's training (step 20) and its evaluation
+
+    with pytest.raises(SystemExit):
+        run_trial(spec, Dies())
+    result = run_trial(spec, None)
+    assert not result.pruned
+    log = (tmp_path / "trial" / ATTEMPTS_FILE).read_text().splitlines()
+    assert sum(" attempt " in line for line in log) == 2
+    assert any("train maze2d-umaze seed0: resumed from step 20 to step 40" in line for line in log)
+    assert sum("from step 0 to step 20" in line for line in log) == 1  # rung 1 was not trained again
+    c = tracking.client()
+    exp = c.get_experiment_by_name("test-retry")
+    runs = c.search_runs([exp.experiment_id])
+    trial_runs = [r for r in runs if r.data.tags.get("mdd.kind") == "trial"]
+    train_runs = [r for r in runs if r.data.tags.get("mdd.task")]
+    assert len(trial_runs) == 1 and len(train_runs) == 1
+    assert trial_runs[0].info.status == "FINISHED" and trial_runs[0].info.run_id == result.run_id
+    steps = [m.step for m in c.get_metric_history(train_runs[0].info.run_id, "loss/planner")]
+    assert sorted(steps) == sorted(set(steps)) and max(steps) == 40  # no step logged twice
+
+
+def test_a_trial_whose_worker_is_lost_is_failed_and_enqueued_again(tmp_path, monkeypatch):
+    """Ray's retries spent (WorkerLost): the driver marks the trial FAIL (Optuna's heartbeat does
+    not work with ask/tell), enqueues its schedule again to continue from its directory, and it completes."""
+    lost = []
+
+    class Losing(runner.InProcessExecutor):
+        def poll(self):
+            if self.pending and self.pending[0].number == 0 and not lost:
+                spec = self.pending.pop(0)
+                lost.append(spec)
+                return [(spec.number, WorkerLost("NodeDiedError: node 10.0.0.7 died"))]
+            return super().poll()
+
+    monkeypatch.setattr(runner, "InProcessExecutor", Losing)
+    lines = []
+    study = run_sweep(options(tmp_path, 2), ensure, echo=lines.append)
+    first = study.trials[0]
+    assert first.state.name == "FAIL" and first.user_attrs["interrupted"] and "NodeDiedError" in first.user_attrs["error"]
+    again = [t for t in study.trials if t.user_attrs.get("resume_dir") == first.user_attrs["work_dir"]]
+    assert len(again) == 1 and again[0].state.name == "COMPLETE" and again[0].user_attrs["schedule"] == "15x31"
+    assert again[0].user_attrs["requeues"] == 1
+    assert any("lost its worker" in line and "re-enqueued" in line for line in lines)
+    counted = [t for t in study.trials if t.state.name == "COMPLETE"]
+    assert len(counted) == 2  # --trials 2: the lost attempt is not counted
+
+
+def test_a_schedule_lost_again_and_again_is_failed_for_good(tmp_path, monkeypatch):
+    class AlwaysLost(runner.InProcessExecutor):
+        def poll(self):
+            if self.pending and self.pending[0].schedule == "15x31":
+                spec = self.pending.pop(0)
+                return [(spec.number, WorkerLost("WorkerCrashedError"))]
+            return super().poll()
+
+    monkeypatch.setattr(runner, "InProcessExecutor", AlwaysLost)
+    study = run_sweep(options(tmp_path, 2), ensure, echo=lambda s: None)
+    dv = [t for t in study.trials if t.user_attrs.get("schedule") == "15x31"]
+    assert len(dv) == 1 + runner.MAX_REQUEUES and all(t.state.name == "FAIL" for t in dv)
+    assert "interrupted" not in dv[-1].user_attrs  # counted as a failure: the sweep does not loop forever
+    assert runner.failed_trials(study)[0][1] == "15x31"
+
+
+@pytest.mark.slow
+def test_four_workers_on_the_local_sqlite_defaults_lose_nothing(tmp_path, monkeypatch, capsys):
+    """Four trials at once on 2 cores, every one writing to the default SQLite MLflow store and the
+    driver to the SQLite study: every trial and every run recorded, no "database is locked" lost."""
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    code = sweep_main(["maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze", "--trials", "6", "--workers", "4",
+                       "--rungs", "2", "--span-min", "100", "--out", str(tmp_path / "s"),
+                       "--set", "train.log_every=1", "--set", "train.checkpoint_every=2"])
+    out = capsys.readouterr().out
+    assert code == 0, out[-3000:]
+    meta = json.loads((tmp_path / "s" / "sweep.json").read_text())
+    study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
+    counted = [t for t in study.trials if "constraint" not in t.user_attrs]
+    assert len(counted) == 6 and all(t.state.name in ("COMPLETE", "PRUNED") for t in counted)
+    assert "database is locked" not in out
+    from mdd import tracking
+
+    c = tracking.client()
+    runs = c.search_runs([c.get_experiment_by_name("mdd-sweep").experiment_id], max_results=1000)
+    trained = [t for t in counted if "duplicate_of" not in t.user_attrs]
+    for t in trained:
+        mine = [r for r in runs if r.data.tags.get("mdd.trial") == str(t.number)]
+        assert sum(r.data.tags.get("mdd.kind") == "trial" for r in mine) == 1, t.number
+        assert sum(bool(r.data.tags.get("mdd.task")) for r in mine) == 1, t.number
+        assert all(r.info.status == "FINISHED" for r in mine)
+        (train_run,) = [r for r in mine if r.data.tags.get("mdd.task")]
+        steps = [m.step for m in c.get_metric_history(train_run.info.run_id, "loss/planner")]
+        assert steps and len(steps) == len(set(steps)) == max(steps)  # every step's loss, once
+    assert sum(r.data.tags.get("mdd.kind") == "sweep" for r in runs) == 1
