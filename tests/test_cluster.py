@@ -62,6 +62,14 @@ def test_a_multi_node_sweep_passes_with_server_stores_and_shared_storage(tmp_pat
     with pytest.raises(ConfigError, match="not visible on node"):
         check_cluster(_opts(tmp_path), FakeCluster(2, unreached=["10.0.0.7"]))
     check_cluster(_opts(tmp_path, storage=None, storage_path=None), FakeCluster(1))  # one node: the defaults do
+    # --resume keeps the stores the sweep was started with, whatever the flags say now
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "sweep.json").write_text(json.dumps({"storage": "postgresql+psycopg://u@db/optuna",
+                                                            "storage_path": str(tmp_path / "shared")}))
+    check_cluster(_opts(tmp_path, storage=None, storage_path=None, resume=True), FakeCluster(2))
+    (tmp_path / "s" / "sweep.json").write_text(json.dumps({"storage": "sqlite:////x.db", "storage_path": None}))
+    with pytest.raises(ConfigError, match="not sqlite:////x.db"):
+        check_cluster(_opts(tmp_path, resume=True), FakeCluster(2))
 
 
 def test_a_stale_ray_current_cluster_file_is_never_joined(tmp_path, monkeypatch, capsys):

@@ -198,18 +198,24 @@ def check_cluster(opts: SweepOptions, cluster: RayCluster) -> None:
     if len(nodes) < 2:
         return
     n = len(nodes)
-    if opts.storage is None or _local_url(opts.storage):
-        what = "the default SQLite file in --out" if opts.storage is None else opts.storage
+    storage, storage_path = opts.storage, opts.storage_path
+    meta_path = opts.out / SWEEP_FILE
+    if opts.resume and meta_path.exists():  # a resumed sweep keeps the stores it was started with
+        meta = json.loads(meta_path.read_text())
+        storage = meta["storage"]
+        storage_path = Path(meta["storage_path"]) if meta.get("storage_path") else None
+    if storage is None or _local_url(storage):
+        what = "the default SQLite file in --out" if storage is None else storage
         raise ConfigError(f"a sweep on {n} nodes needs an Optuna storage every node reaches, not {what}: "
                           "pass --storage postgresql://USER@HOST/DB")
     if opts.track and _local_url(tracking_uri()):
         raise ConfigError(f"a sweep on {n} nodes needs an MLflow server every node reaches, not "
                           f"MLFLOW_TRACKING_URI={tracking_uri()}: set MLFLOW_TRACKING_URI=http://HOST:PORT "
                           "(mlflow server), or pass --no-mlflow")
-    if opts.storage_path is None:
+    if storage_path is None:
         raise ConfigError(f"a sweep on {n} nodes needs --storage-path DIR, a directory every node mounts "
                           "(trial directories, checkpoints, datasets)")
-    probe = opts.storage_path / ".mdd-probe" / secrets.token_hex(8)
+    probe = storage_path / ".mdd-probe" / secrets.token_hex(8)
     probe.parent.mkdir(parents=True, exist_ok=True)
     probe.write_text("mdd")
     try:
@@ -217,7 +223,7 @@ def check_cluster(opts: SweepOptions, cluster: RayCluster) -> None:
     finally:
         probe.unlink(missing_ok=True)
     if missing:
-        raise ConfigError(f"--storage-path {opts.storage_path} is not visible on node(s) {', '.join(missing)}: "
+        raise ConfigError(f"--storage-path {storage_path} is not visible on node(s) {', '.join(missing)}: "
                           "mount it on every node at the same path")
 
 
