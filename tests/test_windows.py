@@ -38,6 +38,24 @@ def test_goal_values_hand_computed_and_normalized():
     assert set(starts.tolist()) <= {0, 1, 2, 3, 5, 6, 7, 8, 9}
 
 
+def test_steps_dwelling_in_the_goal_start_no_path_as_in_dv():
+    """DV's segmentation: a path starts at a step outside the goal and ends at the first goal step
+    after it. A stream that arrives at step 3, dwells there to step 6, leaves, and arrives again at 9
+    and stays to the end has 2 paths, not 2 plus one one-step path per dwelling step."""
+    rewards = np.zeros(14)
+    rewards[[3, 4, 5, 6, 9, 10, 11, 12, 13]] = 1
+    ds = make_dataset(14, rewards=rewards)
+    starts, stops = path_bounds(ds, ValueSpec(mode="goal", max_path_length=100))
+    assert starts.tolist() == [0, 7] and stops.tolist() == [4, 10]
+    w = WindowDataset(ds, Schedule.parse("1x3"), ValueSpec(mode="goal", max_path_length=100))
+    assert w.num_paths == 2 and len(w) == 7 and w.valid_starts.tolist() == [0, 1, 2, 3, 7, 8, 9]
+    # an episode boundary inside a dwell: the next episode's first step is in the goal, no path
+    timeouts = np.zeros(14, bool)
+    timeouts[4] = True
+    starts, stops = path_bounds(make_dataset(14, rewards=rewards, timeouts=timeouts), ValueSpec(mode="goal"))
+    assert starts.tolist() == [0, 7] and stops.tolist() == [4, 10]
+
+
 def test_a_dataset_that_never_reaches_a_goal_is_rejected():
     with pytest.raises(DatasetError, match="never reaches the goal"):
         path_bounds(make_dataset(6), GOAL)
@@ -143,4 +161,4 @@ def test_inverse_dynamics_trains_on_dvs_policy_data_not_only_the_planners_paths(
     assert [x.tolist() for x in policy_segments(ant, spec, span=2)] == [[0, 6], [4, 12], [4, 10]]
     w = WindowDataset(ant, Schedule.parse("1,1"), spec)
     assert w.policy_starts.tolist() == [0, 1, 2, 3, 6, 7, 8, 9]
-    assert w.valid_starts.tolist() == [0, 1, 2, 3, 4]  # the planner still sees only goal-reaching paths
+    assert w.valid_starts.tolist() == [0, 1, 2, 3]  # the planner sees goal-reaching paths; step 4 dwells

@@ -53,10 +53,11 @@ class Normalizer:
 class ValueSpec:
     """How a domain turns rewards into Monte-Carlo value targets.
 
-    mode "goal" (Maze2D, AntMaze): a path is the stretch of at most ``max_path_length`` steps
-    that ends at a goal-reaching step (reward >= 1); steps that reach no goal before the next
-    episode boundary belong to no path and start no window. Each step earns reward - 1, the
-    steps past the end count as at the goal (0), discount 1.
+    mode "goal" (Maze2D, AntMaze): a path starts at a step that is not a goal step (reward < 1)
+    and ends at the first goal step after it (DV's segmentation), keeping at most its last
+    ``max_path_length`` steps; the steps an agent dwells in the goal after arriving start no
+    path, and steps that reach no goal before the next episode boundary belong to no path. Each
+    step earns reward - 1, the steps past the end count as at the goal (0), discount 1.
     mode "episode" (Kitchen): a path is an episode (ends at terminals/timeouts); the value is the
     discounted return over ``max_path_length`` steps, the last reward repeating past the end.
     """
@@ -84,7 +85,9 @@ def path_bounds(ds: Dataset, spec: ValueSpec) -> tuple[np.ndarray, np.ndarray]:
     stops = np.flatnonzero(ends) + 1
     starts = np.concatenate([[0], stops[:-1]])
     if spec.mode == "goal":
-        keep = goal[stops - 1]
+        # Every goal step ends a path, so a path that starts at a goal step is that one step: the
+        # agent dwelling in the goal. DV starts paths only at steps outside the goal.
+        keep = goal[stops - 1] & ~goal[starts]
         starts, stops = starts[keep], stops[keep]
         starts = np.maximum(starts, stops - spec.max_path_length)
         if len(starts) == 0:
