@@ -9,6 +9,17 @@ from pathlib import Path
 
 import mdd
 
+# What a run computes, versioned: bumped by every change to the data, windows, networks, losses,
+# training or planning that changes results, so that a table never pools runs of different
+# computations (mdd/report/tables.py groups by it). Runs recorded before it existed carry none.
+#   2: goal paths start outside the goal, as DV segments them (676765b)
+RECIPE = 2
+
+
+def clean(commit_text: str) -> bool:
+    """A commit that names its code exactly: a clean git checkout, not +dirty, a bare version or none."""
+    return bool(commit_text) and not commit_text.endswith("+dirty") and not commit_text.startswith("mdd ")
+
 
 @functools.cache
 def commit() -> str:

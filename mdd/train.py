@@ -270,7 +270,8 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
     info = {"task": task.name, "schedule": label, "method": method, "profile": profile, "dataset": dataset_source,
             "dataset_generator": str(dataset.meta.get("generator", "user")),
             "dataset_generator_version": str(dataset.meta.get("generator_version", "")),
-            "dataset_steps": len(dataset), "commit": provenance.commit(), "config": cfg.to_dict()}
+            "dataset_steps": len(dataset), "commit": provenance.commit(), "recipe": provenance.RECIPE,
+            "config": cfg.to_dict()}
 
     params = {"task": task.name, "domain": task.domain, "schedule": label, "method": method,
               "profile": profile, "dataset": dataset_source, **cfg.flat()}
@@ -279,6 +280,7 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
     tags = {"mdd.task": task.name, "mdd.domain": task.domain, "mdd.schedule": label, "mdd.method": method,
             "mdd.profile": profile, "mdd.dataset_generator": info["dataset_generator"],
             "mdd.dataset_generator_version": info["dataset_generator_version"], "mdd.commit": info["commit"],
+            "mdd.recipe": str(provenance.RECIPE),
             "mdd.machine": provenance.machine(),
             "mdd.seed": str(cfg.train.seed), **(extra_tags or {})}
     total = trainer.total_steps

@@ -33,7 +33,8 @@ def _log_run(tmp_path, task, schedule, mean, episodes, steps=100, profile="cpu",
     params = {**cfg.flat(), "train.steps": planned, "bc.steps": planned}  # as mdd-train logs them
     with tracking.run(f"mdd/{task}", params=params,
                       tags={"mdd.task": task, "mdd.schedule": schedule, "mdd.profile": profile,
-                            "mdd.dataset_generator": generator, "mdd.method": method}) as run:
+                            "mdd.dataset_generator": generator, "mdd.method": method,
+                            "mdd.commit": "0123456789ab", "mdd.recipe": "2"}) as run:
         pass
     scores = _scores(mean, episodes)
     path = tmp_path / f"{run.run_id}" / "eval.json"
@@ -140,7 +141,8 @@ def test_runs_of_another_variant_get_their_own_row(store, tmp_path):
 
     params = {**resolve("cpu").flat(), "train.steps": 100, "planner.time_embedding": "dv"}
     with tr.run("mdd/maze2d-umaze", params=params, tags={"mdd.task": "maze2d-umaze", "mdd.schedule": "15x31",
-                                                         "mdd.profile": "cpu", "mdd.dataset_generator": "mdd.x"}) as run:
+                                                         "mdd.profile": "cpu", "mdd.dataset_generator": "mdd.x",
+                                                         "mdd.recipe": "2"}) as run:
         pass
     path = tmp_path / "variant" / "eval.json"
     path.parent.mkdir()
@@ -150,7 +152,7 @@ def test_runs_of_another_variant_get_their_own_row(store, tmp_path):
     assert {m.variant for m in ms} == {"", "planner.time_embedding=dv"}
     t1 = tables.build_table1(ms)
     assert _row(t1, "DV", note_has="100 steps, planner.time_embedding=dv").cells["maze2d-umaze"].mean == 10.0
-    plain = [r for r in t1.rows if r.method == "DV" and r.note == "generated data, cpu profile, 100 steps"]
+    plain = [r for r in t1.rows if r.method == "DV" and r.note == "generated data, cpu profile, 100 steps; recipe 2"]
     assert len(plain) == 1 and plain[0].cells["maze2d-umaze"].mean == 90.0
 
 
@@ -285,3 +287,31 @@ def test_committed_tables_are_what_the_committed_ledger_gives(tmp_path):
     assert report_main(["tables", "--ledger", str(root / "runs.jsonl"), "--out", str(tmp_path), "--no-figures"]) == 0
     for name in ["table1.md"] + [p.name for p in root.glob("table2-*.md")] + [p.name for p in root.glob("learning-*.md")]:
         assert (tmp_path / name).read_text() == (root / name).read_text(), name
+
+
+def _record(run, mean, recipe=2, commit="0123456789ab", dataset="maze2d-umaze.hdf5", version="1", schedule="15x31"):
+    return {"id": f"{run}@100", "task": "maze2d-umaze", "method": "mdd", "schedule": schedule, "profile": "cpu",
+            "seed": 0, "steps": 100, "planned_steps": 100, "normalized": [mean, mean + 2.0], "recipe": recipe,
+            "commit": commit, "dataset": dataset, "data_generator": "mdd.tasks.maze2d",
+            "data_generator_version": version}
+
+
+def test_a_cell_never_pools_recipes_or_datasets_and_flags_unclean_commits():
+    from mdd.report import tables
+
+    ms = tables.measurements([
+        _record("a", 50.0), _record("b", 60.0),  # recipe 2, one dataset: one cell of 2 seeds
+        _record("c", 90.0, recipe=None),  # recorded before recipes: its own row
+        _record("d", 10.0, dataset="maze2d-umaze-20000-s0.hdf5"),  # other data: left out of the cell, said so
+        _record("e", 70.0, recipe=None, commit="0123456789ab+dirty"),
+    ])
+    t1 = tables.build_table1(ms)
+    dv = [r for r in t1.rows if r.method == "DV" and r.source == "measured"]
+    assert len(dv) == 2
+    new = next(r for r in dv if r.note.endswith("recipe 2"))
+    old = next(r for r in dv if r.note.endswith("recipe not recorded"))
+    cell = new.cells["maze2d-umaze"]
+    assert cell.seeds == 2 and cell.mean == 56.0 and cell.left_out == 1 and cell.unclean == 0
+    assert "1 on other data left out" in cell.text()
+    old_cell = old.cells["maze2d-umaze"]
+    assert old_cell.seeds == 2 and old_cell.unclean == 1 and "1 not from a clean commit" in old_cell.text()

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+from mdd import provenance
 from mdd.errors import MddError
 from mdd.schedule import Schedule
 from mdd.tasks import domain_tasks, get_task
@@ -40,6 +41,8 @@ class Cell:
     published: str | None = None  # a reported number exactly as the paper prints it
     ci: tuple[float, float] | None = None  # 95% interval over seeds (two or more runs)
     below_bc: bool = False
+    unclean: int = 0  # runs trained by a dirty tree or an unknown commit: flagged, never hidden
+    left_out: int = 0  # runs of the same row on another dataset, not pooled into this cell
 
     def text(self) -> str:
         if self.published is not None:
@@ -49,7 +52,9 @@ class Cell:
         seeds = f"{self.seeds} seed" + ("s" if self.seeds != 1 else "")
         spread = f"[{self.ci[0]:.1f}, {self.ci[1]:.1f}]" if self.ci else f"± {self.se:.1f}"
         mark = f" {BELOW_BC}" if self.below_bc else ""
-        return f"{self.mean:.1f} {spread}{mark} (n={self.episodes}, {seeds})"
+        flags = (f", {self.unclean} not from a clean commit" if self.unclean else "") + (
+            f", {self.left_out} on other data left out" if self.left_out else "")
+        return f"{self.mean:.1f} {spread}{mark} (n={self.episodes}, {seeds}{flags})"
 
 
 @dataclass
@@ -161,6 +166,9 @@ class Measurement:
     scores: list[float] = field(default_factory=list)  # per-episode normalized scores
     train_seconds: float | None = None
     variant: str = ""  # settings that differ from the profile's for the task, e.g. "planner.time_embedding=dv"
+    recipe: str = ""  # the code's computation version (mdd.provenance.RECIPE); "" when not recorded
+    dataset: str = ""  # which data: file name and generator version
+    clean: bool = True  # trained by a clean, named commit (not +dirty, not unknown)
 
     @property
     def finished(self) -> bool:
@@ -175,7 +183,9 @@ class Measurement:
         return cls(rec["id"], rec["task"], rec.get("schedule", ""), rec["profile"],
                    _data_label(rec.get("data_generator", "user")), int(rec["steps"]), mean, se, n,
                    rec["method"], int(rec["seed"]), int(rec["planned_steps"]), scores, rec.get("train_seconds"),
-                   variant(rec))
+                   variant(rec), "" if rec.get("recipe") is None else str(rec["recipe"]),
+                   f"{rec.get('dataset') or 'unnamed'} gen {rec.get('data_generator_version') or '?'}",
+                   provenance.clean(rec.get("commit", "")))
 
 
 # What a variant ignores: how a run was executed and logged, its length (a group's own key),
@@ -237,12 +247,23 @@ def _seed_interval(ms: list[Measurement], reps: int = 2000) -> tuple[float, floa
 
 
 def pool(ms: list[Measurement]) -> Cell | None:
+    """One cell from runs of one dataset: where a task's runs used several (another file, another
+    generator version), the cell keeps the dataset most runs used and says how many it left out."""
     if not ms:
         return None
+    counts: dict[str, int] = {}
+    for m in ms:
+        counts[m.dataset] = counts.get(m.dataset, 0) + 1
+    if len(counts) > 1:
+        keep = max(counts, key=lambda d: (counts[d], d))
+        cell = pool([m for m in ms if m.dataset == keep])
+        cell.left_out = len(ms) - counts[keep]
+        return cell
     n = sum(max(m.episodes, 1) for m in ms)
     mean = sum(m.mean * max(m.episodes, 1) for m in ms) / n
     se = math.sqrt(sum((m.se * max(m.episodes, 1)) ** 2 for m in ms)) / n
-    return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms], ci=_seed_interval(ms))
+    return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms], ci=_seed_interval(ms),
+                unclean=sum(not m.clean for m in ms))
 
 
 def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: str) -> Row:
@@ -250,20 +271,26 @@ def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: 
     return Row(method, "measured", cells, note)
 
 
-def _groups(ms: list[Measurement]) -> dict[tuple[str, str, int, str], list[Measurement]]:
-    """Planner runs comparable enough to share a row: same profile, data kind, training length and variant."""
-    out: dict[tuple[str, str, int, str], list[Measurement]] = {}
+Key = tuple[str, str, int, str, str]  # profile, data kind, training steps, variant, recipe
+
+
+def _groups(ms: list[Measurement]) -> dict[Key, list[Measurement]]:
+    """Planner runs comparable enough to share a row: same profile, data kind, training length,
+    variant and recipe (the code's computation version). Within a row, a cell pools only runs on
+    one dataset (``_cells``)."""
+    out: dict[Key, list[Measurement]] = {}
     for m in ms:
         if m.method == "mdd":
-            out.setdefault((m.profile, m.data, m.steps, m.variant), []).append(m)
+            out.setdefault((m.profile, m.data, m.steps, m.variant, m.recipe), []).append(m)
     return out
 
 
-def _bc_row(ms: list[Measurement], key: tuple[str, str, int, str], columns: list[str]) -> Row | None:
+def _bc_row(ms: list[Measurement], key: Key, columns: list[str]) -> Row | None:
     """The BC floor of a planner group: BC runs of the profile's own BC settings on the same data
-    kind and profile (BC's own steps)."""
-    profile, data, planner_steps, _ = key
-    bc = [m for m in ms if m.method == "bc" and m.profile == profile and m.data == data and not m.variant]
+    kind, profile and recipe (BC's own steps)."""
+    profile, data, planner_steps, _, recipe = key
+    bc = [m for m in ms if m.method == "bc" and m.profile == profile and m.data == data and not m.variant
+          and m.recipe == recipe]
     if not bc:
         return None
     steps = sorted({m.steps for m in bc})
@@ -283,9 +310,10 @@ def _mark_below_bc(rows: list[Row], bc: Row | None) -> None:
                 cell.below_bc = cell.mean <= floor.mean
 
 
-def _note(key: tuple[str, str, int, str]) -> str:
-    profile, data, steps, variant = key
-    return f"{data} data, {profile} profile, {steps} steps" + (f", {variant}" if variant else "")
+def _note(key: Key) -> str:
+    profile, data, steps, variant, recipe = key
+    return (f"{data} data, {profile} profile, {steps} steps" + (f", {variant}" if variant else "")
+            + f"; recipe {recipe or 'not recorded'}")
 
 
 def _domain_of(task: str) -> str | None:
