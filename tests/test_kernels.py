@@ -2,6 +2,7 @@
 fp32's or bf16's precision) and short-plan attention, and where compiled graphs use them."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -240,3 +241,23 @@ def test_compiled_inference_graphs_use_the_attention_kernel_and_training_graphs_
     x = torch.randn(3, 9, 64)
     assert "mdd.attention" in _graph_targets(attn, x, train=False)
     assert "mdd.attention" not in _graph_targets(attn, x, train=True)  # no autograd formula: autograd's path
+
+
+def test_a_stale_build_lock_of_a_killed_builder_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatch):
+    import os
+    import time
+
+    from mdd import kernels
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    from torch.utils.cpp_extension import _get_build_directory
+
+    lock = Path(_get_build_directory("mdd_kernels", verbose=False)) / "lock"
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    lock.touch()
+    kernels._clear_stale_build_lock()
+    assert lock.exists()  # a build may be running right now
+    old = time.time() - kernels.STALE_BUILD_LOCK_S - 60
+    os.utime(lock, (old, old))
+    kernels._clear_stale_build_lock()
+    assert not lock.exists()

@@ -77,10 +77,35 @@ def loaded() -> bool:
     return _loaded
 
 
+STALE_BUILD_LOCK_S = 600  # a build takes about 25 s; a lock this old was left by a killed builder
+
+
+def _clear_stale_build_lock() -> None:
+    """torch.utils.cpp_extension waits, forever, for the lock file of a build whose process was
+    killed (a sweep worker SIGKILLed mid-build leaves one): every later process then hangs at its
+    first compiled call. A lock far older than any build is removed, with a warning."""
+    import time
+
+    try:  # where load() builds; a torch without this helper only loses the cleanup
+        from torch.utils.cpp_extension import _get_build_directory
+
+        lock = Path(_get_build_directory("mdd_kernels", verbose=False)) / "lock"
+    except Exception:
+        return
+    try:
+        age = time.time() - lock.stat().st_mtime
+    except OSError:
+        return
+    if age > STALE_BUILD_LOCK_S:
+        log.warning("removing a stale kernel build lock %s (%.0f s old; its builder died)", lock, age)
+        lock.unlink(missing_ok=True)
+
+
 def _build() -> None:
     from torch.utils.cpp_extension import load
 
     if not hasattr(torch.ops.mdd, "attention"):
+        _clear_stale_build_lock()
         load(name="mdd_kernels", sources=[str(p) for p in _SOURCES], extra_cflags=["-O3", "-fopenmp"],
              extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
     _register_python_side()
