@@ -21,8 +21,36 @@ EXIT_USAGE = 2
 
 
 class _Parser(argparse.ArgumentParser):
+    """One-line errors, defaults shown in --help, and --version on every command."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _Help)
+        super().__init__(*args, **kwargs)
+        self.add_argument("--version", action="version", version=_version())
+
     def error(self, message: str) -> None:  # one line instead of usage + message
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a default where there is one to show and the help does not already say it."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False, [], argparse.SUPPRESS) or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _version() -> str:
+    from mdd import __version__, provenance
+
+    return f"mdd {__version__} ({provenance.commit()}, recipe {provenance.RECIPE})"
+
+
+def _profiles() -> list[str]:
+    from mdd.config import PROFILES
+
+    return list(PROFILES)
 
 
 def _quiet() -> None:
@@ -60,8 +88,8 @@ def _device(spec: str | None) -> str | None:
 
 
 def _add_size(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", "--episodes", dest="size", type=int, default=None,
-                   help="dataset size (environment steps for mazes, demonstrations for Kitchen); default: the task's")
+    p.add_argument("--size", "--steps", "--demos", dest="size", type=int, default=None,
+                   help="dataset size: environment steps for mazes, demonstrations for Kitchen (default: the task's)")
 
 
 def resolve_dataset(task, source: str | None, size: int | None = None, seed: int = 0, progress: bool = True,
@@ -81,13 +109,13 @@ def data_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-data", description="Generate and inspect offline datasets.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     gen = sub.add_parser("generate", help="generate a task's dataset")
-    gen.add_argument("task")
+    gen.add_argument("task", help="a registered task (mdd-data tasks)")
     _add_size(gen)
-    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--seed", type=int, default=0, help="generator seed (the default datasets use 0)")
     gen.add_argument("--out", type=Path, default=None, help="output HDF5 file (default: in MDD_DATA_DIR)")
-    gen.add_argument("--quiet", action="store_true")
+    gen.add_argument("--quiet", action="store_true", help="no progress bar")
     info = sub.add_parser("info", help="summarize a dataset file")
-    info.add_argument("path")
+    info.add_argument("path", help="an HDF5 dataset file")
     sub.add_parser("tasks", help="list the registered tasks")
 
     def body(args: argparse.Namespace) -> int:
@@ -95,7 +123,12 @@ def data_main(argv: list[str] | None = None) -> int:
         from mdd.tasks import get_task, task_names
 
         if args.command == "tasks":
-            print("\n".join(task_names()))
+            print(f"{'task':<24} {'domain':<8} {'H':>3} {'DV stride':>9} {'span limit':>10} {'default dataset':>16}")
+            for name in task_names():
+                t = get_task(name)
+                unit = "demos" if t.domain == "kitchen" else "steps"
+                print(f"{name:<24} {t.domain:<8} {t.horizon:>3} {t.dv_schedule.jumps[0]:>9} {t.max_span:>10} "
+                      f"{t.default_dataset_size:>10,} {unit}")
             return 0
         if args.command == "info":
             ds = loaders.load_dataset(args.path)
@@ -120,11 +153,11 @@ def data_main(argv: list[str] | None = None) -> int:
 # -- mdd-train ----------------------------------------------------------------------------------
 def train_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-train", description="Train a mixed-density planner on one task.")
-    parser.add_argument("task")
+    parser.add_argument("task", help="a registered task (mdd-data tasks)")
     parser.add_argument("--schedule", default=None, help="jumps, e.g. 4x10,6x21 (default: the task's DV stride)")
     parser.add_argument("--method", default="mdd", choices=("mdd", "bc"),
                         help="mdd: the diffusion planner (default); bc: the behaviour-cloning baseline (bc.* config)")
-    parser.add_argument("--profile", default="cpu", help="smoke, cpu or paper (default: cpu)")
+    parser.add_argument("--profile", default="cpu", choices=_profiles(), help="named settings (mdd/config.py)")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                         help="override any config value, e.g. --set train.steps=2000 (repeatable)")
     parser.add_argument("--dataset", default=None, help="HDF5 file or minari:<id> (default: generated)")
@@ -137,7 +170,7 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=None, help="episodes per --eval-at evaluation (default: eval.episodes)")
     parser.add_argument("--ledger", type=Path, default=None, help="append each --eval-at evaluation to this results ledger")
     parser.add_argument("--no-mlflow", action="store_true", help="do not track the run in MLflow")
-    parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or per-step output")
     _add_device(parser, "where to train (default: the config's train.device, auto; a resumed run may move)")
 
     def body(args: argparse.Namespace) -> int:
@@ -204,9 +237,10 @@ def _evaluate_and_record(run_dir: Path, episodes: int | None, ledger: Path | Non
 # -- mdd-eval -----------------------------------------------------------------------------------
 def eval_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-eval", description="Evaluate a trained run under its task's protocol.")
-    parser.add_argument("run_dir", type=Path)
-    parser.add_argument("--episodes", type=int, default=None, help="default: the run's eval.episodes (20 on cpu/paper)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("run_dir", type=Path, help="a run directory (holds checkpoint.pt)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="evaluation episodes (default: the run's eval.episodes: 150 paper, 20 cpu, 10 quick, 2 smoke)")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed: episode seeds and the planner's noise")
     parser.add_argument("--num-envs", type=int, default=None, help="environments stepped in parallel")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                         help="override planning settings, e.g. --set plan.candidates=32")
@@ -215,8 +249,8 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--diagnose", action="store_true",
                         help="no episodes: check the inverse dynamics and the plans on the run's data (mdd/diagnose.py)")
     parser.add_argument("--dataset", default=None, help="with --diagnose: data to check on (default: the run's)")
-    parser.add_argument("--no-mlflow", action="store_true")
-    parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--no-mlflow", action="store_true", help="do not log the evaluation to the run's MLflow run")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_device(parser, "where to evaluate (default: the device the run trained on)")
 
     def body(args: argparse.Namespace) -> int:
@@ -252,11 +286,11 @@ def eval_main(argv: list[str] | None = None) -> int:
 # -- mdd-sweep ----------------------------------------------------------------------------------
 def sweep_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-sweep", description="Search piecewise jump schedules for a domain with Optuna on Ray.")
-    parser.add_argument("domain")
+    parser.add_argument("domain", help="maze2d, antmaze or kitchen (a task registry domain)")
     parser.add_argument("--trials", type=int, default=20, help="trials in the study, references included")
     parser.add_argument("--workers", type=int, default=1, help="trials run concurrently")
     parser.add_argument("--seeds", type=int, default=1, help="training seeds per trial")
-    parser.add_argument("--profile", default=None, help="training profile (default: the search space's)")
+    parser.add_argument("--profile", default=None, choices=_profiles(), help="training profile (default: the search space's)")
     parser.add_argument("--space", type=Path, default=None, help="search-space YAML (default: sweeps/<domain>.yaml)")
     parser.add_argument("--out", type=Path, default=None, help="sweep directory (default: runs/sweeps/<domain>)")
     parser.add_argument("--resume", action="store_true", help="continue the sweep in --out")
@@ -276,7 +310,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
                         help="a directory every node mounts: trial directories, checkpoints and datasets live there "
                              "(needed on a cluster of several nodes)")
     parser.add_argument("--no-ray", action="store_true", help="run trials one by one in this process")
-    parser.add_argument("--no-mlflow", action="store_true")
+    parser.add_argument("--no-mlflow", action="store_true", help="track nothing in MLflow")
     _add_device(parser, "where the trials train and evaluate (auto: CUDA when the Ray cluster has GPUs; "
                         "train.gpus sets each trial's share, default 1 on CUDA)")
 
@@ -342,14 +376,14 @@ def report_main(argv: list[str] | None = None) -> int:
                      help="sweep folder whose Optuna study to plot (repeatable; default: runs/sweeps/*)")
     tab.add_argument("--ledger", type=Path, default=None,
                      help="read a results ledger (e.g. reports/runs.jsonl) instead of the MLflow store")
-    tab.add_argument("--no-figures", action="store_true")
+    tab.add_argument("--no-figures", action="store_true", help="tables and CSVs only")
     exp = sub.add_parser("export", help="append the MLflow store's evaluated runs to a results ledger")
     exp.add_argument("--store", default=None, help="MLflow tracking URI (default: MLFLOW_TRACKING_URI, else the project's)")
     exp.add_argument("--ledger", type=Path, default=Path("reports") / "runs.jsonl",
                      help="ledger file (default: reports/runs.jsonl)")
     abl = sub.add_parser("ablations", help="train and evaluate the runs Table 2 still lacks")
-    abl.add_argument("--domain", required=True)
-    abl.add_argument("--profile", default="cpu")
+    abl.add_argument("--domain", required=True, help="the domain whose Table 2 runs to complete")
+    abl.add_argument("--profile", default="cpu", choices=_profiles(), help="named settings (mdd/config.py)")
     abl.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default: the profile's)")
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
     abl.add_argument("--out", type=Path, default=Path("runs") / "ablations", help="run folders (default: runs/ablations)")

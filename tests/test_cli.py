@@ -136,3 +136,58 @@ def test_a_state_view_the_task_lacks_is_refused_before_any_data_is_made(capsys, 
                                              "--no-mlflow", "--quiet"]))
     assert "task kitchen-partial has no state view 'velocities': use one of positions, full" in err
     assert not (tmp_path / "data" / "datasets").exists()
+
+
+def _parsers(main):
+    """Every argparse parser behind a console script (its subcommands' too)."""
+    import argparse
+
+    grabbed = []
+
+    class Stop(Exception):
+        pass
+
+    def grab(self, argv=None, namespace=None):
+        grabbed.append(self)
+        raise Stop
+
+    orig = argparse.ArgumentParser.parse_args
+    argparse.ArgumentParser.parse_args = grab
+    try:
+        main([])
+    except Stop:
+        pass
+    finally:
+        argparse.ArgumentParser.parse_args = orig
+    out = list(grabbed)
+    for action in grabbed[0]._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            out += list(action.choices.values())
+    return out
+
+
+@pytest.mark.parametrize("name", ["data_main", "train_main", "eval_main", "sweep_main", "report_main"])
+def test_every_option_has_help_and_every_command_a_version(name, capsys):
+    import mdd.cli as cli
+    from mdd.config import PROFILES
+
+    main = getattr(cli, name)
+    for parser in _parsers(main):
+        undocumented = [a.dest for a in parser._actions if not a.help]
+        assert not [d for d in undocumented if d != "command"], (parser.prog, undocumented)
+        for action in parser._actions:
+            if "--profile" in action.option_strings:
+                assert list(action.choices) == list(PROFILES)  # quick included: from the registry
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0 and capsys.readouterr().out.startswith("mdd 0.1.0 (")
+
+
+def test_data_tasks_lists_domain_horizon_stride_span_and_size(capsys):
+    from mdd.tasks import task_names
+
+    assert data_main(["tasks"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].split()[:3] == ["task", "domain", "H"] and len(lines) == 1 + len(task_names())
+    umaze = next(line.split() for line in lines if line.startswith("maze2d-umaze "))
+    assert umaze[:5] == ["maze2d-umaze", "maze2d", "32", "15", "800"] and umaze[5] == "1,000,000"

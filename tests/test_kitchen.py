@@ -92,7 +92,7 @@ def test_evaluation_scores_completed_targets():
 
 def test_cli_generates_with_episodes_and_rejects_bad_input(capsys, tmp_path):
     out = tmp_path / "kp.hdf5"
-    assert data_main(["generate", "kitchen-mixed", "--episodes", "1", "--out", str(out), "--quiet"]) == 0
+    assert data_main(["generate", "kitchen-mixed", "--demos", "1", "--out", str(out), "--quiet"]) == 0
     assert storage.load(out).meta["demos"] == 1
     bad = write_hdf5(tmp_path / "bad.hdf5", obs_dim=60, act_dim=9)
     code = train_main(["kitchen-partial", "--profile", "smoke", "--dataset", str(bad), "--out", str(tmp_path / "r")])
