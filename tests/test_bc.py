@@ -90,3 +90,23 @@ def test_two_processes_can_create_a_fresh_store_at_once(tmp_path):
     for p in procs:
         p.join(120)
     assert sorted(queue.get(timeout=5) for _ in procs) == ["ok"] * 3
+
+
+def test_config_hash_is_stable_across_versions():
+    """A key added to the config later, at its neutral value, leaves an old record's hash alone;
+    every key added since the committed ledger's first record is registered as neutral or unhashed."""
+    import json
+    from pathlib import Path
+
+    from mdd.config import Config
+    from mdd.report import ledger
+
+    first = json.loads((Path(__file__).parents[1] / "reports" / "runs.jsonl").read_text().splitlines()[0])
+    old_keys = {(s, k) for s, sec in first["config"].items() for k in sec}
+    added = {(s, k) for s, sec in Config().to_dict().items() for k in sec} - old_keys
+    assert added and added <= set(ledger.NEUTRAL) | ledger._UNHASHED, added - set(ledger.NEUTRAL) - ledger._UNHASHED
+    new = Config.from_dict(first["config"]).to_dict()  # the same setting as today's code records it
+    assert ledger.config_hash(new) == ledger.config_hash(first["config"])
+    changed = json.loads(json.dumps(new))
+    changed["invdyn"]["updates_per_step"] = 4  # not neutral: another computation
+    assert ledger.config_hash(changed) != ledger.config_hash(first["config"])

@@ -31,11 +31,19 @@ REQUIRED = ("id", "task", "method", "schedule", "profile", "seed", "steps", "pla
 # hash, so the seeds of one setting share it.
 _UNHASHED = {("train", "seed"), ("train", "threads"), ("train", "device"), ("train", "gpus"),
              ("train", "log_every"), ("train", "checkpoint_every"), ("eval", "episodes"),
-             ("eval", "rung_episodes"), ("plan", "num_envs"), ("plan", "autotune")}
+             ("eval", "rung_episodes"), ("plan", "num_envs"), ("plan", "autotune"), ("plan", "gemm"),
+             ("plan", "keep_freed_memory"), ("train", "keep_freed_memory")}
+# Keys added to the config after records existed, with the value that computes what the records
+# without them computed: left out of the hash at that value, so an old record and a new one of the
+# same setting hash alike. A key added later must be listed here (or in _UNHASHED); a test checks.
+NEUTRAL = {("invdyn", "batch_size"): 0, ("invdyn", "updates_per_step"): 1}
 
 
 def config_hash(config: dict[str, dict[str, Any]]) -> str:
-    kept = {s: {k: v for k, v in sec.items() if (s, k) not in _UNHASHED} for s, sec in config.items()}
+    """A hash of what a config computes, from the record's own config (never today's defaults):
+    execution settings and keys at their neutral value are left out."""
+    kept = {s: {k: v for k, v in sec.items() if (s, k) not in _UNHASHED and NEUTRAL.get((s, k), object()) != v}
+            for s, sec in config.items()}
     return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -50,7 +58,7 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
     scores = [round(float(x), 4) for x in normalized]
     return {
         "format": FORMAT, "id": f"{run_id}@{steps}", "run_id": run_id, "task": task, "domain": get_task(task).domain,
-        "method": method, "schedule": schedule, "profile": profile, "config_hash": config_hash(cfg.to_dict()),
+        "method": method, "schedule": schedule, "profile": profile, "config_hash": config_hash(config),
         "seed": cfg.train.seed, "steps": int(steps), "planned_steps": int(planned),
         "dataset": Path(dataset).name if dataset else "", "dataset_steps": dataset_steps,
         "data_generator": generator, "data_generator_version": generator_version, "commit": commit,
