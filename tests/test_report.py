@@ -175,9 +175,10 @@ def test_report_command_writes_tables_and_figures(store, tmp_path, capsys):
     assert {"scores-maze2d.png", "scores-maze2d.pdf", "scores-kitchen.png"} <= names  # from the eval.json artifacts
     assert {"learning-maze2d-umaze.png", "learning-maze2d-umaze.md", "learning-maze2d-umaze.csv"} <= names
     curve = (out / "learning-maze2d-umaze.md").read_text()
-    assert "| 5x31, cpu profile, generated data, run of 100 steps | 50 | 40.0" in curve and "| 100 | 60.0" in curve
+    assert "| 5x31, cpu profile, generated data, 1 run of 100 steps evaluated at 50/100, recipe 2 | 50 | 40.0" in curve
+    assert "| 100 | 60.0" in curve
     assert "| BC, cpu profile, generated data | — | 88.0" in curve
-    assert "| 15x31, cpu profile, generated data, run of 100 steps | 100 | 90.0" in curve  # DV's budget, a point
+    assert "| 15x31, cpu profile, generated data, 1 run of 100 steps evaluated at 100, recipe 2 | 100 | 90.0" in curve  # a point
     assert "17x31" not in curve  # other schedules' single finished runs are table cells only
     assert not [n for n in names if n.startswith(".partial")]
     sources = json.loads((out / "sources.json").read_text())
@@ -315,3 +316,23 @@ def test_a_cell_never_pools_recipes_or_datasets_and_flags_unclean_commits():
     assert "1 on other data left out" in cell.text()
     old_cell = old.cells["maze2d-umaze"]
     assert old_cell.seeds == 2 and old_cell.unclean == 1 and "1 not from a clean commit" in old_cell.text()
+
+
+def test_a_learning_curve_never_joins_two_runs_evaluated_at_other_steps():
+    """Two 5k-step runs of one setting, one evaluated at 1k and the other at 2k and 5k: two series,
+    not one curve whose 1k point is another run's (the AntMaze curve did that)."""
+    from mdd.report import learning
+
+    def rec(run, steps, mean, seed):
+        r = _record(run, mean)
+        r.update(id=f"{run}@{steps}", steps=steps, planned_steps=5000, seed=seed)
+        return r
+
+    ms = tables.measurements([rec("a", 1000, 10.0, 0), rec("b", 2000, 20.0, 1), rec("b", 5000, 30.0, 1),
+                              rec("c", 2000, 24.0, 2), rec("c", 5000, 34.0, 2)], finished_only=False)
+    curve = learning.curves(ms)["maze2d-umaze"]
+    steps = sorted(tuple(sorted(s.points)) for s in curve.series)
+    assert steps == [(1000,), (2000, 5000)]
+    joined = next(s for s in curve.series if len(s.points) == 2)
+    assert joined.points[2000].seeds == 2 and joined.points[2000].mean == 23.0  # b and c pooled: same steps
+    assert "2 runs of 5000 steps evaluated at 2000/5000" in joined.label

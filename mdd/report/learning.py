@@ -1,8 +1,10 @@
 """Learning curves: normalized score against training steps, with the BC floor drawn in.
 
-A series is one (profile, data, schedule, planned length, variant) of a task evaluated at two
-or more step counts (``mdd-train --eval-at``), or part-way through (a run stopped before its
-planned steps); each point pools that series' runs (training seeds) at one step, like a table cell.
+A series is the runs (training seeds) of one setting (profile, data, schedule, planned length,
+variant, recipe) of a task that were evaluated at the same steps (``mdd-train --eval-at``), or
+part-way through (a run stopped before its planned steps); each point pools those runs at one
+step, like a table cell. Runs evaluated at other steps form another series: a curve never joins
+one run's early points to another run's later ones.
 Beside them, DV's schedule trained to other budgets (finished runs of fewer planned steps) shows
 as single points: a 2k-step run is not the 2k point of a 10k run (its learning rate has decayed).
 """
@@ -31,20 +33,32 @@ class Curve:
     bc: dict[str, Cell] = field(default_factory=dict)  # "profile / data" -> BC's pooled cell
 
 
-def _series_label(m: Measurement) -> str:
-    return (f"{m.schedule}, {m.profile} profile, {m.data} data, run of {m.planned} steps"
-            + (f", {m.variant}" if m.variant else ""))
+def _series_label(m: Measurement, runs: int, steps) -> str:
+    return (f"{m.schedule}, {m.profile} profile, {m.data} data, {runs} run{'s' if runs != 1 else ''} of "
+            f"{m.planned} steps evaluated at {'/'.join(map(str, steps))}" + (f", {m.variant}" if m.variant else "")
+            + (f", recipe {m.recipe}" if m.recipe else ""))
+
+
+def _run_of(m: Measurement) -> str:
+    return m.run_id.rsplit("@", 1)[0]  # a ledger id is run@step
 
 
 def curves(ms: list[Measurement]) -> dict[str, Curve]:
     out: dict[str, Curve] = {}
+    evaluated: dict[str, set[int]] = {}
+    for m in ms:
+        evaluated.setdefault(_run_of(m), set()).add(m.steps)
+
+    def key_of(m: Measurement):
+        return (m.profile, m.data, m.schedule, m.planned, m.variant, m.recipe, tuple(sorted(evaluated[_run_of(m)])))
+
     for task in sorted({m.task for m in ms}):
         planner = [m for m in ms if m.task == task and m.method == "mdd"]
-        keys = sorted({(m.profile, m.data, m.schedule, m.planned, m.variant) for m in planner})
+        keys = sorted({key_of(m) for m in planner})
         dv = str(get_task(task).dv_schedule)
         series, budgets = [], []
         for key in keys:
-            runs = [m for m in planner if (m.profile, m.data, m.schedule, m.planned, m.variant) == key]
+            runs = [m for m in planner if key_of(m) == key]
             steps = sorted({m.steps for m in runs})
             if len(steps) < 2 and all(m.finished for m in runs):
                 if key[2] == dv:  # DV's schedule trained to this budget: a point beside its curves
@@ -53,14 +67,16 @@ def curves(ms: list[Measurement]) -> dict[str, Curve]:
             at = {s: [m for m in runs if m.steps == s] for s in steps}
             seconds = {s: sum(m.train_seconds for m in v) / len(v) for s, v in at.items()
                        if all(m.train_seconds is not None for m in v)}
-            series.append(Series(_series_label(runs[0]), {s: pool(v) for s, v in at.items()}, seconds))
+            n_runs = len({_run_of(m) for m in runs})
+            series.append(Series(_series_label(runs[0], n_runs, key[-1]), {s: pool(v) for s, v in at.items()}, seconds))
         if not series:
             continue
         for key in budgets:
-            runs = [m for m in planner if (m.profile, m.data, m.schedule, m.planned, m.variant) == key]
+            runs = [m for m in planner if key_of(m) == key]
             seconds = ({runs[0].steps: sum(m.train_seconds for m in runs) / len(runs)}
                        if all(m.train_seconds is not None for m in runs) else {})
-            series.append(Series(_series_label(runs[0]), {runs[0].steps: pool(runs)}, seconds))
+            series.append(Series(_series_label(runs[0], len({_run_of(m) for m in runs}), key[-1]),
+                                 {runs[0].steps: pool(runs)}, seconds))
         curve = Curve(task, series)
         for profile, data in sorted({(m.profile, m.data) for m in planner}):
             bc = [m for m in ms if m.task == task and m.method == "bc" and m.finished
