@@ -370,7 +370,9 @@ def report_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-report", description="Rebuild the paper's tables and figures from the MLflow store.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     tab = sub.add_parser("tables", help="Tables 1 and 2 (Markdown, LaTeX, CSV) and figures")
-    tab.add_argument("--out", type=Path, default=Path("reports"), help="output folder (default: reports/)")
+    tab.add_argument("--out", type=Path, default=None,
+                     help="output folder (default: reports/ with --ledger; runs/report/ from an MLflow store, so the "
+                          "committed reports/ are rebuilt only from the committed ledger unless --out says so)")
     tab.add_argument("--store", default=None, help="MLflow tracking URI (default: MLFLOW_TRACKING_URI, else the project's)")
     tab.add_argument("--sweep", type=Path, action="append", default=None,
                      help="sweep folder whose Optuna study to plot (repeatable; default: runs/sweeps/*)")
@@ -388,6 +390,9 @@ def report_main(argv: list[str] | None = None) -> int:
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
     abl.add_argument("--out", type=Path, default=Path("runs") / "ablations", help="run folders (default: runs/ablations)")
     abl.add_argument("--dry-run", action="store_true", help="list what is missing and stop")
+    abl.add_argument("--ledger", type=Path, default=None,
+                     help="what has been measured: a results ledger (e.g. reports/runs.jsonl) instead of the MLflow store; "
+                          "each new evaluation is appended to it")
     _add_device(abl, "where to train and evaluate")
 
     def tables_body(args: argparse.Namespace) -> int:
@@ -395,10 +400,11 @@ def report_main(argv: list[str] | None = None) -> int:
 
         if args.ledger is not None and args.store is not None:
             raise MddError("--ledger and --store are two sources: give one")
-        markdown, paths = build(args.out, args.store, args.sweep, with_figures=not args.no_figures,
+        out = args.out or (Path("reports") if args.ledger is not None else Path("runs") / "report")
+        markdown, paths = build(out, args.store, args.sweep, with_figures=not args.no_figures,
                                 ledger_path=args.ledger)
         print(markdown)
-        print(f"wrote {len(paths)} files under {args.out}/: " + ", ".join(p.name for p in paths))
+        print(f"wrote {len(paths)} files under {out}/: " + ", ".join(p.name for p in paths))
         return 0
 
     def ablations_body(args: argparse.Namespace) -> int:
@@ -415,10 +421,16 @@ def report_main(argv: list[str] | None = None) -> int:
         if _device(args.device) is not None:
             overrides["train.device"] = args.device
         resolve(args.profile, None, overrides)  # bad profile or override: one line, before any work
-        try:
-            have = measured_runs(store_uri(None))
-        except MddError:
-            have = []  # no store yet: everything is missing
+        if args.ledger is not None:
+            from mdd.report import ledger
+            from mdd.report.tables import measurements
+
+            have = measurements(ledger.read(args.ledger)) if args.ledger.exists() else []
+        else:
+            try:
+                have = measured_runs(store_uri(None))
+            except MddError:
+                have = []  # no store yet: everything is missing
         todo = missing_ablations(have, args.domain, args.profile)
         for name, schedule in todo:
             print(f"missing: {name} {schedule} ({args.profile})")
@@ -434,6 +446,10 @@ def report_main(argv: list[str] | None = None) -> int:
             train(task, task.validate_schedule(schedule), cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),
                   profile=args.profile, dataset_source=source)
             res = evaluate(run_dir, args.episodes)
+            if args.ledger is not None:
+                from mdd.report import ledger
+
+                ledger.append(args.ledger, [ledger.record_from_run(run_dir, res)])
             print(f"{name} {schedule}: normalized {res.normalized_mean:.1f} ± {res.normalized_se:.1f} "
                   f"({res.episodes} episodes)")
         return 0

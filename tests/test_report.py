@@ -336,3 +336,21 @@ def test_a_learning_curve_never_joins_two_runs_evaluated_at_other_steps():
     joined = next(s for s in curve.series if len(s.points) == 2)
     assert joined.points[2000].seeds == 2 and joined.points[2000].mean == 23.0  # b and c pooled: same steps
     assert "2 runs of 5000 steps evaluated at 2000/5000" in joined.label
+
+
+def test_tables_from_a_store_never_overwrite_the_committed_reports_by_default(store, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "reports").mkdir()
+    (tmp_path / "reports" / "table1.md").write_text("committed")
+    assert report_main(["tables", "--no-figures"]) == 0
+    assert (tmp_path / "reports" / "table1.md").read_text() == "committed"
+    assert (tmp_path / "runs" / "report" / "table1.md").exists()
+    assert "under runs/report/" in capsys.readouterr().out
+
+
+def test_ablations_read_what_is_measured_from_a_ledger(tmp_path, capsys):
+    book = tmp_path / "runs.jsonl"
+    book.write_text(json.dumps(_record("a", 50.0, schedule="17x31")) + "\n")
+    assert report_main(["ablations", "--domain", "maze2d", "--ledger", str(book), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "missing: maze2d-umaze 25x31 (cpu)" in out and "missing: maze2d-umaze 17x31" not in out
