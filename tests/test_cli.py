@@ -38,14 +38,17 @@ def test_bad_schedule(capsys, tmp_path, schedule, words):
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--profile", "huge"], "unknown profile 'huge'"),
+    (["--profile", "huge"], "argument --profile: invalid choice: 'huge'"),
     (["--set", "train.stepz=3"], "unknown config key 'train.stepz'"),
     (["--set", "train.steps=many"], "not a valid int"),
     (["--set", "planner.d_model=100"], "multiple of 32"),
     (["--set", "nonsense"], "not of the form"),
 ])
 def test_bad_config(capsys, tmp_path, args, words):
-    code = train_main(["maze2d-umaze", "--profile", "smoke", "--out", str(tmp_path / "r"), *args])
+    try:
+        code = train_main(["maze2d-umaze", "--profile", "smoke", "--out", str(tmp_path / "r"), *args])
+    except SystemExit as exc:  # argparse's own checks (choices) exit from parse_args, with code 2
+        code = exc.code
     assert words in one_line_error(capsys, code)
     assert not (tmp_path / "r").exists()
 
