@@ -23,7 +23,7 @@ The drill:
    was killed after; no training step up to there was logged twice. Exit 1 naming the first
    check that fails.
 
-Takes about 3-4 minutes on 2 cores. ``.ci/run`` runs it after the test suite.
+Takes about 3-4 minutes on 2 cores. ``.ci/run`` runs it before the test suite.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The multi-node path, on one machine: store checks, datasets by content, retried trials, lost workers.
 
 The whole cluster (PostgreSQL, an mlflow server, two Ray nodes in separate mount namespaces, a
-node killed mid-trial) is benchmarks/cluster_drill.py, which .ci/run runs after this suite.
+node killed mid-trial) is benchmarks/cluster_drill.py, which .ci/run runs beside this suite.
 """
 
 import json
