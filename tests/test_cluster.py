@@ -209,3 +209,4 @@ def test_four_workers_on_the_local_sqlite_defaults_lose_nothing(tmp_path, monkey
         steps = [m.step for m in c.get_metric_history(train_run.info.run_id, "loss/planner")]
         assert steps and len(steps) == len(set(steps)) == max(steps)  # every step's loss, once
     assert sum(r.data.tags.get("mdd.kind") == "sweep" for r in runs) == 1
+

@@ -1,4 +1,4 @@
-"""Search spaces over piecewise-constant jump schedules, read from sweeps/<domain>.yaml.
+"""Search spaces over piecewise-constant jump schedules, read from mdd/sweep/spaces/<domain>.yaml.
 
 A candidate is 1..S contiguous segments; segment i has a jump k_i drawn from [jump.low,
 jump.high] and a weight w_i in (0, 1]. The weights become integer segment lengths (each >= 1)
@@ -18,7 +18,7 @@ import yaml
 from mdd.errors import ConfigError
 from mdd.schedule import Schedule
 
-SWEEPS_DIR = Path(__file__).resolve().parents[2] / "sweeps"
+SWEEPS_DIR = Path(__file__).resolve().parent / "spaces"  # package data: there in a wheel too
 WEIGHT_LOW = 0.05
 
 
