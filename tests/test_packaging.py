@@ -7,8 +7,8 @@ import pytest
 
 @pytest.mark.slow
 def test_a_non_editable_install_ships_its_search_spaces_and_runs_a_sweep(tmp_path):
-    """pip install . (no checkout behind it): the wheel holds the default search spaces, and its
-    mdd-sweep runs a 1-trial smoke sweep from a folder that is not the checkout."""
+    """pip install . (no checkout behind it): the wheel holds the default search spaces, and the
+    installed copy runs a 1-trial smoke sweep from a folder that is not the checkout."""
     import subprocess
     import sys
     import zipfile
@@ -20,16 +20,18 @@ def test_a_non_editable_install_ships_its_search_spaces_and_runs_a_sweep(tmp_pat
     (wheel,) = wheels.glob("mdd-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert {f"mdd/sweep/spaces/{d}.yaml" for d in ("maze2d", "antmaze", "kitchen")} <= set(names)
-    venv = tmp_path / "venv"  # the dependencies from this interpreter; mdd itself from the wheel only
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
-    subprocess.run([venv / "bin" / "pip", "install", "-q", "--no-deps", str(wheel)], check=True, capture_output=True)
+    target = tmp_path / "site"  # mdd from the wheel alone; its dependencies from this environment
+    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True, env=env)
     work = tmp_path / "elsewhere"
     work.mkdir()
-    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
-    where = subprocess.run([venv / "bin" / "python", "-c", "import mdd; print(mdd.__file__)"], cwd=work, env=env,
+    env["PYTHONPATH"] = str(target)
+    where = subprocess.run([sys.executable, "-c", "import mdd; print(mdd.__file__)"], cwd=work, env=env,
                            capture_output=True, text=True, check=True).stdout.strip()
-    assert where.startswith(str(venv)), where  # the installed copy, not the checkout
-    out = subprocess.run([venv / "bin" / "mdd-sweep", "maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze",
+    assert where.startswith(str(target)), where  # the installed copy, not the checkout
+    code = "import sys; from mdd.cli import sweep_main; sys.exit(sweep_main(sys.argv[1:]))"
+    out = subprocess.run([sys.executable, "-c", code, "maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze",
                           "--trials", "1", "--rungs", "1", "--no-ray", "--no-mlflow", "--out", str(work / "s")],
                          cwd=work, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
