@@ -126,9 +126,8 @@ def data_main(argv: list[str] | None = None) -> int:
             print(f"{'task':<24} {'domain':<8} {'H':>3} {'DV stride':>9} {'span limit':>10} {'default dataset':>16}")
             for name in task_names():
                 t = get_task(name)
-                unit = "demos" if t.domain == "kitchen" else "steps"
-                print(f"{name:<24} {t.domain:<8} {t.horizon:>3} {t.dv_schedule.jumps[0]:>9} {t.max_span:>10} "
-                      f"{t.default_dataset_size:>10,} {unit}")
+                print(f"{name:<24} {t.domain:<8} {t.horizon:>3} {t.dv_stride:>9} {t.max_span:>10} "
+                      f"{t.default_dataset_size:>10,} {t.dataset_unit}")
             return 0
         if args.command == "info":
             ds = loaders.load_dataset(args.path)

@@ -146,7 +146,7 @@ class RayCluster:
         import ray
 
         self.ray, self.address = ray, address or os.environ.get("RAY_ADDRESS") or None
-        env = {"MLFLOW_TRACKING_URI": tracking_uri(), "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": str(threads)}
+        env = {"MLFLOW_TRACKING_URI": default_tracking_uri(), "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": str(threads)}
         if not self.address:  # this machine's data directory is the workers' too
             env["MDD_DATA_DIR"] = str(data_dir())
         kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env}, "include_dashboard": False,
@@ -183,10 +183,6 @@ class RayCluster:
             self.ray.shutdown()
 
 
-def tracking_uri() -> str:
-    return default_tracking_uri()
-
-
 def _local_url(url: str) -> bool:
     """A store URL that names a file of this machine (SQLite, a file store, a bare path)."""
     return url.startswith(("sqlite:", "file:")) or "://" not in url
@@ -208,9 +204,10 @@ def check_cluster(opts: SweepOptions, cluster: RayCluster) -> None:
         what = "the default SQLite file in --out" if storage is None else storage
         raise ConfigError(f"a sweep on {n} nodes needs an Optuna storage every node reaches, not {what}: "
                           "pass --storage postgresql://USER@HOST/DB")
-    if opts.track and _local_url(tracking_uri()):
+    uri = default_tracking_uri()
+    if opts.track and _local_url(uri):
         raise ConfigError(f"a sweep on {n} nodes needs an MLflow server every node reaches, not "
-                          f"MLFLOW_TRACKING_URI={tracking_uri()}: set MLFLOW_TRACKING_URI=http://HOST:PORT "
+                          f"MLFLOW_TRACKING_URI={uri}: set MLFLOW_TRACKING_URI=http://HOST:PORT "
                           "(mlflow server), or pass --no-mlflow")
     if storage_path is None:
         raise ConfigError(f"a sweep on {n} nodes needs --storage-path DIR, a directory every node mounts "

@@ -76,6 +76,7 @@ class Task(ABC):
     max_span: int  # longest planning span a schedule may have
     value: ValueSpec
     default_dataset_size: int
+    dataset_unit: str = "steps"  # what default_dataset_size counts (Kitchen: demonstrations)
     rebase_dims: tuple[int, ...] = ()
     paper_schedule: str | None = None  # the paper's MDD schedule for the domain, if it gives one
     benchmark: bool = True  # part of the domain's sweeps and tables (False: a dataset-only task)

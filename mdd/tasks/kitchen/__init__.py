@@ -180,7 +180,7 @@ _COMMON = dict(
     domain="kitchen", obs_dim=OBS_DIM, act_dim=9, horizon=32, dv_stride=4,
     episode_steps=EPISODE_STEPS, max_span=EPISODE_STEPS,
     value=ValueSpec(mode="episode", discount=0.997, max_path_length=EPISODE_STEPS),
-    default_dataset_size=400, paper_schedule="4x10,6x21",
+    default_dataset_size=400, dataset_unit="demos", paper_schedule="4x10,6x21",
     # DV plans over D4RL's Kitchen observation: 9 robot and 21 object joint positions (its 30 goal
     # values are constant and normalize to zero). FrankaKitchen-v1's 59 values also hold 29
     # velocities (robot 9..17, objects 39..58): "full" keeps them.
