@@ -140,6 +140,8 @@ def test_one_backward_of_the_summed_losses_is_three_separate_updates(umaze_datas
                                       "invdyn.updates_per_step": 2})
     ds = storage.load(umaze_dataset_path)
     merged, separate = (Trainer(task, Schedule.parse("2x10,4x21"), cfg, ds) for _ in range(2))
+    initial = {net: torch.cat([p.detach().flatten().clone() for p in getattr(separate.agent, net).state_dict().values()])
+               for net in ("planner", "critic", "invdyn")}
     for _ in range(2):
         out = merged.train_step()
         a, g, w = separate.agent, separate.generator, separate.windows
@@ -160,10 +162,16 @@ def test_one_backward_of_the_summed_losses_is_three_separate_updates(umaze_datas
         torch.testing.assert_close(out["loss/invdyn"], loss_invdyn.detach(), atol=1e-5, rtol=1e-4)
     # Eager, the merged update is bitwise the separate ones. Compiled, float noise in gradients
     # that are zero in exact arithmetic (the key biases under softmax) is normalized by Adam into
-    # steps up to the learning rate: there, weights agree to a few Adam steps.
-    steps_bound = 4 * max(cfg.planner.lr, cfg.critic.lr, cfg.invdyn.lr)
-    tol = {"atol": steps_bound, "rtol": 0} if compiled else {"atol": 0, "rtol": 0}
+    # steps up to the learning rate, so there the two updates are compared as a whole: each
+    # network's weight change agrees with the separate updates' to 2% of its size (measured: 0.3% for the critic, 1e-7 for the others), and that
+    # change is far from nothing (an update that moved no weight fails both ways).
     for net in ("planner", "critic", "invdyn"):
-        for (name, p), q in zip(getattr(merged.agent, net).state_dict().items(),
-                                getattr(separate.agent, net).state_dict().values()):
-            torch.testing.assert_close(p, q, **tol, msg=f"{net}.{name}")
+        pairs = list(zip(getattr(merged.agent, net).state_dict().items(), getattr(separate.agent, net).state_dict().values()))
+        if not compiled:
+            for (name, p), q in pairs:
+                torch.testing.assert_close(p, q, atol=0, rtol=0, msg=f"{net}.{name}")
+        change_merged = torch.cat([p.flatten() for (_, p), _ in pairs]) - initial[net]
+        change_separate = torch.cat([q.flatten() for _, q in pairs]) - initial[net]
+        size = change_separate.norm()
+        assert size > 0, f"{net}: the separate updates moved nothing"
+        assert (change_merged - change_separate).norm() <= 0.02 * size, f"{net}: the merged update differs"

@@ -48,18 +48,43 @@ def test_policy_returns_bounded_actions_for_every_environment():
 
 def test_a_smaller_batch_is_padded_to_the_largest_seen_and_answered_in_order():
     planner = MCSSPlanner(smoke_agent(), Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0))
-    shapes = []
-    plan = planner.plan
-    planner.plan = lambda obs: (shapes.append(tuple(obs.shape)), plan(obs))[1]
-    planner(np.zeros((4, 3)))
-    actions = planner(np.zeros((2, 3)))  # the last, partial batch of an evaluation
-    assert shapes == [(4, 3), (4, 3)] and actions.shape == (2, 2)
+    planned, answered = [], []
+    plan, actions_toward = planner.plan, planner.actions_toward
+    planner.plan = lambda obs: (planned.append(obs.clone()), plan(obs))[1]
+    planner.actions_toward = lambda obs, target: (answered.append(actions_toward(obs, target)), answered[-1])[1]
+    rng = np.random.default_rng(0)
+    planner(rng.normal(size=(4, 3)))
+    last = rng.normal(size=(2, 3)).astype(np.float32)  # the last, partial batch of an evaluation
+    actions = planner(last)
+    assert [tuple(o.shape) for o in planned] == [(4, 3), (4, 3)]
+    # environment i is row i of the padded batch, and its answer is that row's action
+    torch.testing.assert_close(planned[1][:2], torch.from_numpy(last), atol=0, rtol=0)
+    torch.testing.assert_close(planned[1][2:], torch.from_numpy(last[:1]).expand(2, 3), atol=0, rtol=0)
+    np.testing.assert_array_equal(actions, answered[1][:2].numpy())
+
+
+def _plans(agent, **plan):
+    """The chosen plans for fixed observations, with the agent's networks and these plan.* settings."""
+    agent.cfg = resolve("smoke", overrides={"plan.candidates": 3, **{f"plan.{k}": v for k, v in plan.items()}})
+    planner = MCSSPlanner(agent, Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0), seed=0)
+    chosen, values = planner.plan(torch.linspace(-1, 1, 6).view(2, 3))
+    return planner, chosen, values
 
 
 def test_planning_precision_and_solver_come_from_the_config():
-    agent = Agent(resolve("smoke", overrides={"plan.precision": "bf16", "plan.solver": "dpm++2m",
-                                              "plan.candidates": 3}), Schedule.parse("2x4"), 3, 2)
-    planner = MCSSPlanner(agent, Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0))
-    assert planner.dtype is torch.bfloat16
-    chosen, values = planner.plan(torch.randn(2, 3))
-    assert chosen.dtype == torch.float32 and values.shape == (2, 3) and torch.isfinite(chosen).all()
+    agent = Agent(resolve("smoke", overrides={"plan.candidates": 3}), Schedule.parse("2x4"), 3, 2)
+    torch.manual_seed(0)
+    with torch.no_grad():  # adaLN-Zero starts at eps = 0, where every solver gives the same plan
+        for p in agent.planner_ema.model.parameters():
+            p.normal_(0, 0.2)
+    _, ddim, _ = _plans(agent, precision="fp32", solver="ddim")
+    _, ddim_again, _ = _plans(agent, precision="fp32", solver="ddim")
+    _, dpm, _ = _plans(agent, precision="fp32", solver="dpm++2m")
+    planner, bf16, values = _plans(agent, precision="bf16", solver="dpm++2m")
+    # fp32 plans are deterministic, so a difference below is the setting's (measured: 7.9 at
+    # plans up to 530 for the solver; 1.7 for bf16 against fp32)
+    torch.testing.assert_close(ddim_again, ddim, atol=0, rtol=0)
+    assert (dpm - ddim).abs().max() > 1.0, "plan.solver=dpm++2m gave DDIM's plans"
+    assert planner.dtype is torch.bfloat16 and 0 < (bf16 - dpm).abs().max() < 0.05 * dpm.abs().max(), \
+        "plan.precision=bf16 not used (or not the same plans to bf16's precision)"
+    assert bf16.dtype == torch.float32 and values.shape == (2, 3) and torch.isfinite(bf16).all()
