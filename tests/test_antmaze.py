@@ -38,6 +38,8 @@ def test_grid_matches_the_env_and_play_cells_are_open(name):
 def test_evaluation_counts_success_only_at_the_goal():
     task = get_task("antmaze-medium-diverse")
     assert (task.run_episodes(lambda o: np.zeros((len(o), 8)), 2, num_envs=2, progress=False) == 0).all()
+    # the data's navigator reaches D4RL's goal cell from the start: both episodes succeed
+    np.testing.assert_array_equal(task.run_episodes(task.expert_policy(), 2, num_envs=2, progress=False), [1, 1])
 
 
 def test_waypoint_env_rewards_progress_and_arrival():

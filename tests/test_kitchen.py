@@ -84,10 +84,28 @@ def test_generated_dataset_follows_the_format(tmp_path):
     np.testing.assert_array_equal(back.infos["completed"], ds.infos["completed"])
 
 
-def test_evaluation_scores_completed_targets():
+def test_evaluation_scores_completed_targets(monkeypatch):
+    import mdd.tasks.kitchen as kitchen
+    from mdd.tasks.kitchen.expert import ScriptedExpert
+
     task = get_task("kitchen-partial")
     scores = task.run_episodes(lambda obs: np.zeros((len(obs), 9)), episodes=2, num_envs=2, progress=False)
     assert scores.shape == (2,) and (scores == 0).all()
+    # the scripted demonstrator drives the evaluation's own envs: one environment does the
+    # microwave only, the other all four targets in order
+    envs, experts = [], []
+    make_env = kitchen.make_env
+    monkeypatch.setattr(kitchen, "make_env", lambda *a, **k: envs.append(make_env(*a, **k)) or envs[-1])
+    sequences = [["microwave"], kitchen.in_order(kitchen.TARGETS)]
+
+    def demonstrator(obs):
+        if not experts:
+            experts.extend(ScriptedExpert(env, seq, np.random.default_rng(0), action_noise=0.0)
+                           for env, seq in zip(envs, sequences))
+        return np.stack([a if (a := e.act()) is not None else np.zeros(9) for e in experts])
+
+    scores = task.run_episodes(demonstrator, episodes=2, num_envs=2, progress=False)
+    np.testing.assert_array_equal(scores, [1, 4])
 
 
 def test_cli_generates_with_episodes_and_rejects_bad_input(capsys, tmp_path):
