@@ -1,3 +1,5 @@
+import sys
+
 import h5py
 import numpy as np
 import pytest
@@ -91,12 +93,13 @@ def test_minari_episodes_flatten_to_d4rl_layout():
     np.testing.assert_array_equal(ds.observations[3], FakeEpisode(2).observations[0])
 
 
-def test_minari_prefix_without_minari_installed():
-    try:
-        import minari  # noqa: F401
-    except ImportError:
-        with pytest.raises(DatasetError, match="needs minari"):
-            loaders.load_dataset("minari:pointmaze-umaze-v2")
-    else:
-        with pytest.raises(DatasetError, match="not available locally"):
-            loaders.load_dataset("minari:definitely-not-a-dataset-v0")
+def test_minari_prefix_without_minari_installed(monkeypatch):
+    monkeypatch.setitem(sys.modules, "minari", None)  # makes `import minari` raise ImportError
+    with pytest.raises(DatasetError, match=r"needs minari: pip install 'mdd\[minari\]'"):
+        loaders.load_dataset("minari:pointmaze-umaze-v2")
+
+
+def test_minari_prefix_with_a_dataset_that_is_not_local():
+    pytest.importorskip("minari")  # the test extra installs it; .ci/run fails on a skip
+    with pytest.raises(DatasetError, match="not available locally"):
+        loaders.load_dataset("minari:definitely-not-a-dataset-v0")
