@@ -74,8 +74,23 @@ def install() -> bool:
         onednn = is_lp_weight or packed_weight_node.target == onednn_pack
         return pack_linear(self, graph, onednn, batch_size, input, packed_weight_node, bias)
 
+    _originals.update(pack_linear_weight=pack_weight, pack_linear=pack_linear)
     device_op.pack_linear_weight, device_op.pack_linear = pack_linear_weight, pack_linear_node
     return True
+
+
+_originals: dict = {}
+
+
+def uninstall() -> None:
+    """Give inductor back its own weight packing (tests confine the wrap to themselves)."""
+    if _originals:
+        from torch._inductor.fx_passes import mkldnn_fusion
+
+        for name, fn in _originals.items():
+            setattr(mkldnn_fusion.CpuMkldnnDeviceOp, name, fn)
+        _originals.clear()
+    install.cache_clear()
 
 
 def _wants_onednn(transpose_weight_node, batch_size) -> bool:

@@ -6,6 +6,21 @@ import pytest
 
 warnings.filterwarnings("ignore")
 
+# A skip whose reason starts so is a fact about the machine (no AVX2, a GPU present, another
+# torch). With MDD_STRICT_SKIPS=1 (.ci/run) any other skip fails: a test that should run here did not.
+MACHINE_SKIP = "not on this machine: "
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and os.environ.get("MDD_STRICT_SKIPS") == "1" and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        if MACHINE_SKIP not in reason:
+            report.outcome = "failed"
+            report.longrepr = f"skipped on a machine where it should run (MDD_STRICT_SKIPS=1): {reason}"
+
 
 @pytest.fixture(scope="session", autouse=True)
 def isolated_dirs(tmp_path_factory):

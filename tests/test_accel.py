@@ -7,6 +7,7 @@ import sys
 import pytest
 import torch
 
+from conftest import MACHINE_SKIP
 from mdd import accel
 from mdd.config import resolve
 from mdd.errors import ConfigError
@@ -55,6 +56,7 @@ def _tiny_planner():
     return model
 
 
+@pytest.mark.slow
 def test_compiled_networks_match_eager_in_training_and_inference():
     model = _tiny_planner()
     x, t = torch.randn(4, 6, 3), torch.rand(4)
@@ -122,6 +124,7 @@ def test_compile_can_be_switched_off():
     assert resolve("paper").train.compile and not resolve("smoke").train.compile
 
 
+@pytest.mark.slow
 def test_inference_autotuning_is_a_switch():
     model = _tiny_planner().eval()
     tuned = accel.Compiled(model, enabled=True, device="cpu", inference=True)
@@ -200,7 +203,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
-@pytest.mark.skipif(not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"), reason="glibc only")
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"), reason=MACHINE_SKIP + "glibc only")
 def test_kept_heap_memory_is_reused_without_fresh_page_faults():
     def faults(mode: str) -> int:
         out = subprocess.run([sys.executable, "-c", _REUSE_PROBE, mode], capture_output=True, text=True, check=True)

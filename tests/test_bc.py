@@ -80,6 +80,7 @@ def _touch_store(uri, queue):
         queue.put(repr(exc))
 
 
+@pytest.mark.slow
 def test_two_processes_can_create_a_fresh_store_at_once(tmp_path):
     uri = f"sqlite:///{tmp_path / 'fresh.db'}"
     ctx = multiprocessing.get_context("spawn")

@@ -112,6 +112,7 @@ def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path):
     assert proc.stderr.strip().splitlines()[-1].startswith("mdd-train: error: schedule jump 0 is below 1")
 
 
+@pytest.mark.slow
 def test_a_stale_generated_dataset_is_regenerated(capsys, tmp_path, monkeypatch):
     import h5py
 

@@ -72,6 +72,7 @@ def test_a_multi_node_sweep_passes_with_server_stores_and_shared_storage(tmp_pat
         check_cluster(_opts(tmp_path, resume=True), FakeCluster(2))
 
 
+@pytest.mark.slow
 def test_a_stale_ray_current_cluster_file_is_never_joined(tmp_path, monkeypatch, capsys):
     """After a `ray start --head` that was killed, its address file stays behind; a sweep without
     --address still starts its own local Ray (it used to die with ValueError in ray.init)."""
@@ -89,6 +90,7 @@ def test_a_stale_ray_current_cluster_file_is_never_joined(tmp_path, monkeypatch,
     assert "15x31" in captured.out
 
 
+@pytest.mark.slow
 def test_a_dataset_is_rebuilt_where_its_path_is_missing_and_checked_by_content(tmp_path, monkeypatch):
     task = get_task("maze2d-umaze")
     ds, path = resolve_dataset(task, None, 2000, progress=False, root=tmp_path / "driver")
@@ -105,6 +107,7 @@ def test_a_dataset_is_rebuilt_where_its_path_is_missing_and_checked_by_content(t
         DatasetRef(ref.task, str(tmp_path / "gone.hdf5"), ref.sha256, 0).open(task)
 
 
+@pytest.mark.slow
 def test_a_retried_trial_continues_its_mlflow_run_and_its_checkpoints(tmp_path, umaze_dataset_path):
     """A worker that dies mid-trial: the retry resumes from the checkpoint, in the same MLflow runs."""
     from mdd import tracking
@@ -138,6 +141,7 @@ def test_a_retried_trial_continues_its_mlflow_run_and_its_checkpoints(tmp_path, 
     assert sorted(steps) == sorted(set(steps)) and max(steps) == 40  # no step logged twice
 
 
+@pytest.mark.slow
 def test_a_trial_whose_worker_is_lost_is_failed_and_enqueued_again(tmp_path, monkeypatch):
     """Ray's retries spent (WorkerLost): the driver marks the trial FAIL (Optuna's heartbeat does
     not work with ask/tell), enqueues its schedule again to continue from its directory, and it completes."""

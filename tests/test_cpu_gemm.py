@@ -8,8 +8,43 @@ from torch._inductor.utils import run_and_get_code
 from mdd import accel, cpu_gemm
 from mdd.config import resolve
 from mdd.errors import ConfigError
+from conftest import MACHINE_SKIP
 
-needs_wrapping = pytest.mark.skipif(not cpu_gemm.install(), reason="this torch's inductor packs weights differently")
+WRAPPED_TORCH = ("2.13.", "2.14.")  # the torch versions whose inductor cpu_gemm is tested to wrap
+
+
+@pytest.fixture
+def wrapped():
+    """cpu_gemm's wrap of inductor for this test only (never at collection, for the whole session)."""
+    if not torch.__version__.startswith(WRAPPED_TORCH):
+        pytest.skip(f"{MACHINE_SKIP}torch {torch.__version__} is not a version cpu_gemm wraps")
+    assert cpu_gemm.install(), f"cpu_gemm could not wrap torch {torch.__version__}'s inductor"
+    yield
+    cpu_gemm.uninstall()
+
+
+needs_wrapping = pytest.mark.usefixtures("wrapped")
+
+
+def test_the_wrap_is_confined_to_the_tests_that_ask_for_it():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torch._inductor.fx_passes import mkldnn_fusion
+
+    tests = Path(__file__).parent
+    probe = ("import sys; sys.path.insert(0, sys.argv[1]); import test_cpu_gemm; "
+             "from torch._inductor.fx_passes import mkldnn_fusion as m; print(m.CpuMkldnnDeviceOp.pack_linear_weight.__module__)")
+    collected = subprocess.run([sys.executable, "-c", probe, str(tests)], capture_output=True, text=True, check=True)
+    assert collected.stdout.split()[-1].startswith("torch."), "collecting this module wrapped inductor"
+    op = mkldnn_fusion.CpuMkldnnDeviceOp
+    cpu_gemm.uninstall()  # evaluation graphs compiled by earlier tests install it, as they should
+    own = op.pack_linear_weight
+    assert own.__module__.startswith("torch.")
+    assert cpu_gemm.install() and op.pack_linear_weight.__module__ == "mdd.cpu_gemm"
+    cpu_gemm.uninstall()
+    assert op.pack_linear_weight is own
 
 
 def _libraries_in_graph(gemm: str) -> set[str]:

@@ -12,6 +12,7 @@ import torch
 from torch.overrides import TorchFunctionMode
 from torch.utils._pytree import tree_flatten
 
+from conftest import MACHINE_SKIP
 from mdd import device
 from mdd.cli import eval_main, train_main
 from mdd.config import resolve
@@ -45,6 +46,7 @@ def _networks(policy):
     return [agent.planner, agent.critic, agent.invdyn, agent.planner_ema.model, agent.invdyn_ema.model]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["mdd", "bc"])
 def test_train_and_evaluate_make_nothing_off_the_configured_device(tmp_path, umaze_dataset_path, method):
     from mdd.diagnose import diagnose_run
@@ -93,7 +95,7 @@ def test_device_names_are_checked_and_cuda_is_never_a_quiet_fallback():
                 device.resolve(spec)
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+@pytest.mark.skipif(torch.cuda.is_available(), reason=MACHINE_SKIP + "it has CUDA; this test needs a machine without")
 def test_cli_refuses_cuda_without_one_line_and_exit_2(tmp_path, umaze_dataset_path, capsys):
     args = ["maze2d-umaze", "--profile", "smoke", "--dataset", str(umaze_dataset_path), "--no-mlflow", "--quiet",
             "--out", str(tmp_path / "run")]

@@ -20,6 +20,7 @@ def empty_data_dir(tmp_path, monkeypatch):
     return tmp_path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("domain", sorted(ONE_TASK))
 def test_smoke_train_and_evaluate_every_domain_from_nothing(domain, empty_data_dir, capsys):
     task, run = ONE_TASK[domain], empty_data_dir / "run"
@@ -31,6 +32,7 @@ def test_smoke_train_and_evaluate_every_domain_from_nothing(domain, empty_data_d
     assert result["episode_seeds"][0] >= EVAL_SEED_BASE
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("domain", sorted(ONE_TASK))
 def test_smoke_sweep_of_every_domain_from_nothing(domain, empty_data_dir, capsys):
     code = sweep_main([domain, "--trials", "1", "--profile", "smoke", "--tasks", ONE_TASK[domain], "--no-ray",
@@ -40,6 +42,7 @@ def test_smoke_sweep_of_every_domain_from_nothing(domain, empty_data_dir, capsys
     assert "FAILED" not in out and "   1  " in out  # one ranked row
 
 
+@pytest.mark.slow
 def test_a_sweep_whose_every_trial_fails_exits_1(empty_data_dir, capsys, monkeypatch):
     import mdd.sweep.runner as runner
 
@@ -55,6 +58,7 @@ def test_a_sweep_whose_every_trial_fails_exits_1(empty_data_dir, capsys, monkeyp
     assert "2 trial(s) failed:" in captured.out and "RuntimeError: worker exploded" in captured.out
 
 
+@pytest.mark.slow
 def test_an_untrainable_dataset_is_rejected_before_any_worker(empty_data_dir, capsys, monkeypatch):
     from mdd.data.storage import Dataset
     from mdd.tasks.maze2d import Maze2DTask
@@ -85,6 +89,7 @@ class _SeedRecorder(gymnasium.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("domain", sorted(ONE_TASK))
 def test_evaluation_seeds_are_disjoint_from_data_generation_seeds(domain, monkeypatch, empty_data_dir):
     real_make = gymnasium.make

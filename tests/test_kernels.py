@@ -2,16 +2,28 @@
 fp32's or bf16's precision) and short-plan attention, and where compiled graphs use them."""
 
 import math
+import os
 from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from conftest import MACHINE_SKIP
 from mdd import accel, kernels
 from mdd.models.layers import SelfAttention, TanhGELU, mlp
 
-needs_kernels = pytest.mark.skipif(not kernels.prepare(), reason="mdd.kernels is used only on x86 CPUs with AVX-512 or AVX2")
+@pytest.fixture
+def built():
+    """The kernels, built (or loaded from the cache): a CPU that should run them and cannot fails."""
+    if os.environ.get("MDD_NO_KERNELS"):
+        pytest.skip("MDD_NO_KERNELS is set")
+    if not kernels.worthwhile():
+        pytest.skip(f"{MACHINE_SKIP}mdd.kernels run only on x86 CPUs with AVX-512, or AVX2 and FMA")
+    assert kernels.prepare(), "mdd.kernels did not build on a CPU that should run them (see the warning)"
+
+
+needs_kernels = pytest.mark.usefixtures("built")
 
 
 def _gelu64(x: torch.Tensor) -> torch.Tensor:

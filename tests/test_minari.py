@@ -53,6 +53,7 @@ def _collect(case, monkeypatch, tmp_path):
     return task, generated, dataset_id
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_a_real_minari_dataset_means_the_same_as_the_generated_one(case, monkeypatch, tmp_path):
     task, generated, dataset_id = _collect(case, monkeypatch, tmp_path)
@@ -68,6 +69,7 @@ def test_a_real_minari_dataset_means_the_same_as_the_generated_one(case, monkeyp
                                monte_carlo_values(generated, task.value, starts, stops))
 
 
+@pytest.mark.slow
 def test_minari_data_trains_and_evaluates_through_the_cli(monkeypatch, tmp_path, capsys):
     task, _, dataset_id = _collect("antmaze", monkeypatch, tmp_path)
     run = tmp_path / "run"
@@ -77,6 +79,7 @@ def test_minari_data_trains_and_evaluates_through_the_cli(monkeypatch, tmp_path,
     assert f"{task.name} 25x39: normalized" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_minari_dataset_of_another_task_is_one_line_exit_2(monkeypatch, tmp_path, capsys):
     _, _, dataset_id = _collect("pointmaze", monkeypatch, tmp_path)
     code = train_main(["kitchen-partial", "--profile", "smoke", "--dataset", f"minari:{dataset_id}",

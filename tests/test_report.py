@@ -234,6 +234,7 @@ def test_artifacts_live_beside_the_local_store(store, tmp_path):
     assert list((tmp_path / "mlartifacts").rglob("eval.json"))
 
 
+@pytest.mark.slow
 def test_ablations_runs_what_is_missing_then_nothing(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'abl.db'}")
     args = ["ablations", "--domain", "kitchen", "--profile", "smoke", "--episodes", "1", "--out", str(tmp_path / "runs")]

@@ -1,6 +1,7 @@
 """Sweeps on the smoke profile, restricted to maze2d-umaze to stay fast."""
 
 import json
+from pathlib import Path
 
 import optuna
 import pytest
@@ -28,6 +29,7 @@ def states(study):
     return [t.state.name for t in study.trials]
 
 
+@pytest.mark.slow
 def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path):
     study = run_sweep(options(tmp_path, 3), ensure, echo=lambda s: None)
     trials = study.trials
@@ -49,6 +51,7 @@ def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path):
         assert (tmp_path / "sweep" / "trials" / f"{t.number:04d}" / "maze2d-umaze" / "seed0" / "checkpoint.pt").exists()
 
 
+@pytest.mark.slow
 def test_constraint_violations_are_recorded_and_not_trained(tmp_path):
     opts = options(tmp_path, 2)
     opts.space = opts.space.with_overrides(span_min=400, span_max=430, jump_low=2, jump_high=30)
@@ -63,6 +66,7 @@ def test_constraint_violations_are_recorded_and_not_trained(tmp_path):
     assert len(trained) == 2
 
 
+@pytest.mark.slow
 def test_resume_marks_interrupted_trials_and_loses_no_finished_one(tmp_path):
     study = run_sweep(options(tmp_path, 2), ensure, echo=lambda s: None)
     finished_before = {t.number: t.value for t in study.trials if t.state.name == "COMPLETE"}
@@ -123,22 +127,43 @@ def test_resume_without_a_sweep_and_restart_over_one(capsys, tmp_path):
     assert "nothing to resume" in capsys.readouterr().err
 
 
-def test_sweep_on_local_ray_with_two_workers(tmp_path, capsys):
-    """The default path: local Ray started and stopped by the sweep, the pruner behind an actor."""
-    code = sweep_main(["maze2d", *SMALL, "--trials", "2", "--workers", "2", "--span-min", "100",
-                       "--out", str(tmp_path / "s")])
+@pytest.mark.slow
+def test_sweep_on_local_ray_with_two_workers(tmp_path, capsys, monkeypatch):
+    """The default path: local Ray started and stopped by the sweep, tracked in MLflow. Two workers
+    train two trials at the same time, in two processes, and each is recorded once."""
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    code = sweep_main(["maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze", "--trials", "2", "--workers", "2",
+                       "--span-min", "100", "--set", "train.steps=60", "--out", str(tmp_path / "s")])
     out = capsys.readouterr().out
     assert code == 0, out
     assert out.count("trial ") >= 2 and "rank" in out and "15x31" in out
     meta = json.loads((tmp_path / "s" / "sweep.json").read_text())
     study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
-    done = [t for t in study.trials if t.state.name in ("COMPLETE", "PRUNED")]
-    assert len(done) == 2
+    done = [t for t in study.trials if "constraint" not in t.user_attrs]
+    assert len(done) == 2 and all(t.state.name == "COMPLETE" for t in done)
+    from mdd import tracking
+
+    c = tracking.client()
+    runs = c.search_runs([c.get_experiment_by_name("mdd-sweep").experiment_id], max_results=100)
+    training = {}
+    for t in done:
+        mine = [r for r in runs if r.data.tags.get("mdd.trial") == str(t.number)]
+        assert sum(r.data.tags.get("mdd.kind") == "trial" for r in mine) == 1, t.number
+        (training[t.number],) = [r for r in mine if r.data.tags.get("mdd.task")]
+        assert t.user_attrs["mlflow_run_id"] in {r.info.run_id for r in mine}
+        assert training[t.number].data.metrics["eval/normalized_mean"] == pytest.approx(t.user_attrs["scores"]["maze2d-umaze"]["mean"])
+    first, second = (training[t.number].info for t in done)
+    assert first.start_time < second.end_time and second.start_time < first.end_time, "the trials ran one after the other"
+    pids = {line.split(" pid ")[1].split()[0] for t in done
+            for line in (Path(t.user_attrs["work_dir"]) / "attempts.log").read_text().splitlines()
+            if " pid " in line}
+    assert len(pids) == 2
     import ray
 
     assert not ray.is_initialized()
 
 
+@pytest.mark.slow
 def test_a_schedule_measured_before_is_not_trained_again(tmp_path):
     opts = options(tmp_path, 3)
     opts.space = opts.space.with_overrides(min_segments=1, max_segments=1, jump_low=15, jump_high=15, span_min=None)
