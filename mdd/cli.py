@@ -15,7 +15,7 @@ import warnings
 from pathlib import Path
 from typing import Callable
 
-from mdd.errors import MddError
+from mdd.errors import ConfigError, MddError
 
 EXIT_USAGE = 2
 
@@ -319,6 +319,9 @@ def sweep_main(argv: list[str] | None = None) -> int:
         from mdd.sweep.space import space_for
         from mdd.tasks import domain_tasks
 
+        for flag, value in (("--episodes", args.episodes), ("--rungs", args.rungs)):
+            if value is not None and value < 1:  # 0 would mean "the space's own" further down
+                raise ConfigError(f"{flag} {value} must be >= 1")
         tasks = domain_tasks(args.domain)
         space = space_for(args.domain, args.space).with_overrides(
             profile=args.profile, episodes=args.episodes, jump_low=args.jump_low, jump_high=args.jump_high,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import write_hdf5
-from mdd.cli import data_main, eval_main, train_main
+from mdd.cli import data_main, eval_main, report_main, train_main
 
 
 def one_line_error(capsys, code, expected_code=2):
@@ -103,6 +103,19 @@ def test_end_to_end_smoke(capsys, tmp_path):
     assert train_main(["maze2d-umaze", "--schedule", "5x10,20x21", "--profile", "smoke", "--dataset", str(data),
                        "--out", str(run), "--resume", "--quiet"]) == 0
     assert "to step 20" in capsys.readouterr().out
+    # Bad input against a real run: one line, exit 2, and the run and its evaluation untouched.
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    for main, args, words in [
+        (train_main, ["maze2d-umaze", "--schedule", "5x10,20x21", "--profile", "smoke", "--dataset", str(data),
+                      "--out", str(run), "--resume", "--set", "train.steps=40"], "--set cannot change a resumed run"),
+        (eval_main, [str(run), "--episodes", "0"], "--episodes 0 must be >= 1"),
+        (eval_main, [str(run), "--num-envs", "0"], "--num-envs 0 must be >= 1"),
+        (report_main, ["tables", "--ledger", str(tmp_path / "l.jsonl"), "--store", "sqlite:///x.db",
+                       "--out", str(tmp_path / "rep")], "--ledger and --store are two sources: give one"),
+    ]:
+        assert words in one_line_error(capsys, main(args)), args
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+    assert not (tmp_path / "rep").exists() and not (tmp_path / "l.jsonl").exists()
 
 
 def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path):

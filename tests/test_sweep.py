@@ -10,6 +10,7 @@ from mdd.cli import resolve_dataset, sweep_main
 from mdd.data.defaults import DatasetRef
 from mdd.sweep.runner import SweepOptions, ranked, run_sweep
 from mdd.sweep.space import space_for
+from test_cli import one_line_error
 
 SMALL = ["--profile", "smoke", "--tasks", "maze2d-umaze", "--no-mlflow"]
 
@@ -113,6 +114,11 @@ def test_a_failing_trial_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch
     (["maze2d", "--jump-low", "9", "--jump-high", "3"], "jump range [9, 3] is empty"),
     (["maze2d", "--tasks", "maze2d-tiny"], "'maze2d-tiny' is not a maze2d task"),
     (["maze2d", "--space", "/nonexistent.yaml"], "does not exist"),
+    (["maze2d", "--workers", "0"], "--trials, --workers and --seeds must be >= 1"),
+    (["maze2d", "--seeds", "0"], "--trials, --workers and --seeds must be >= 1"),
+    (["maze2d", "--trials", "0"], "--trials, --workers and --seeds must be >= 1"),
+    (["maze2d", "--episodes", "0"], "--episodes 0 must be >= 1"),
+    (["maze2d", "--rungs", "0"], "--rungs 0 must be >= 1"),
 ])
 def test_bad_sweep_input_is_one_line_and_exit_2(capsys, tmp_path, args, words):
     domain, *rest = args
@@ -125,6 +131,44 @@ def test_bad_sweep_input_is_one_line_and_exit_2(capsys, tmp_path, args, words):
 def test_resume_without_a_sweep_and_restart_over_one(capsys, tmp_path):
     assert sweep_main(["maze2d", *SMALL, "--no-ray", "--out", str(tmp_path / "s"), "--resume"]) == 2
     assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_a_sweep_directory_is_resumed_only_as_it_was_started(capsys, tmp_path):
+    """A second sweep into the same directory, a resume of another domain or with other settings
+    is one line and exit 2, and the study is left as it was; more trials or workers may change."""
+    out = str(tmp_path / "s")
+    base = ["--no-ray", "--out", out, "--trials", "1", "--episodes", "1"]
+    assert sweep_main(["maze2d", *SMALL, *base]) == 0
+    study_db = (tmp_path / "s" / "study.db").read_bytes()
+    capsys.readouterr()
+    for args, words in [
+        (["maze2d", *SMALL, *base], "already holds a sweep: pass --resume"),
+        (["kitchen", "--profile", "smoke", "--tasks", "kitchen-partial", "--no-mlflow", *base, "--resume"],
+         "holds a maze2d sweep, not kitchen"),
+        (["maze2d", *SMALL, *base, "--resume", "--set", "train.steps=30"], "these differ: overrides.train.steps unset -> 30"),
+        (["maze2d", *SMALL, *base, "--resume", "--jump-high", "20"], "these differ: space.jump_high 30 -> 20"),
+        (["maze2d", *SMALL, *base, "--resume", "--seeds", "2"], "these differ: seeds 1 -> 2"),
+    ]:
+        err = one_line_error(capsys, sweep_main(args))
+        assert words in err, (args, err)
+    assert (tmp_path / "s" / "study.db").read_bytes() == study_db
+    assert sweep_main(["maze2d", *SMALL, *base[:-4], "--trials", "2", "--episodes", "1", "--resume"]) == 0
+
+
+def test_a_trial_with_two_seeds_trains_and_scores_both(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert sweep_main(["maze2d", *SMALL, "--no-ray", "--out", str(out), "--trials", "1", "--seeds", "2",
+                       "--episodes", "2"]) == 0
+    meta = json.loads((out / "sweep.json").read_text())
+    (trial,) = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"]).trials
+    work = Path(trial.user_attrs["work_dir"]) / "maze2d-umaze"
+    per_seed = [json.loads((work / f"seed{s}" / "eval.json").read_text()) for s in (0, 1)]
+    assert [r["seed"] for r in per_seed] == [1000, 1001]  # each seed's episodes are its own
+    score = trial.user_attrs["scores"]["maze2d-umaze"]
+    assert score["episodes"] == 4 and score["normalized"] == per_seed[0]["normalized"] + per_seed[1]["normalized"]
+    assert trial.value == pytest.approx(sum(score["normalized"]) / 4)
+    for s in (0, 1):
+        assert json.loads((work / f"seed{s}" / "run.json").read_text())["config"]["train"]["seed"] == s
 
 
 @pytest.mark.slow

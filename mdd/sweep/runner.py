@@ -19,7 +19,7 @@ import json
 import os
 import secrets
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
@@ -327,6 +327,22 @@ def _finished(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
     return out
 
 
+def _settings(opts: SweepOptions) -> dict[str, Any]:
+    """What a resumed sweep must share with its start: the space's content, the trials' config
+    overrides, seeds and tasks (the device, trial count and workers may change)."""
+    space = {k: v for k, v in asdict(opts.space).items() if k != "source"}
+    overrides = {k: str(v) for k, v in opts.overrides.items() if k not in ("train.device", "train.gpus")}
+    return json.loads(json.dumps({"space": space, "overrides": overrides, "seeds": opts.seeds,
+                                  "tasks": sorted(opts.tasks) if opts.tasks else None}, default=str))
+
+
+def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [d for k in sorted(set(old) | set(new)) for d in _differences(old.get(k), new.get(k), f"{prefix}{k}.")]
+    shown = ["unset" if v is None else v for v in (old, new)]
+    return [] if old == new else [f"{prefix.rstrip('.')} {shown[0]} -> {shown[1]}"]
+
+
 def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
     out = opts.out
     meta_path = out / SWEEP_FILE
@@ -336,6 +352,9 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
         meta = json.loads(meta_path.read_text())
         if meta["domain"] != opts.domain:
             raise MddError(f"{out} holds a {meta['domain']} sweep, not {opts.domain}")
+        changed = _differences(meta["settings"], _settings(opts)) if "settings" in meta else []
+        if changed:
+            raise MddError(f"--resume continues {out}'s sweep as it was started; these differ: {'; '.join(changed)}")
         meta.setdefault("work_root", str((out / "trials").resolve()))
         return meta, meta["storage"]
     if meta_path.exists():
@@ -347,7 +366,7 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
     work_root = (opts.storage_path / "trials" / f"{opts.domain}-{created.replace(':', '')}-{secrets.token_hex(3)}"
                  if opts.storage_path else out / "trials")
     meta = {"domain": opts.domain, "study_name": f"mdd-{opts.domain}", "storage": storage,
-            "space": opts.space.source, "profile": opts.space.profile, "seeds": opts.seeds,
+            "space": opts.space.source, "profile": opts.space.profile, "seeds": opts.seeds, "settings": _settings(opts),
             "created": created, "mlflow_run_id": None, "work_root": str(work_root.resolve()),
             "storage_path": str(opts.storage_path.resolve()) if opts.storage_path else None}
     return meta, storage
