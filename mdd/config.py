@@ -56,7 +56,7 @@ class InvDynConfig:
     ema: float = 0.995
     # At small budgets the inverse dynamics can be the weaker half of the policy (kitchen-partial,
     # 10k steps at DV's 1:1: sampled-action MSE 0.11 given the true next state, 0.03 with 4
-    # updates of 256 per step, for 42% more time per step; README "Evidence at CPU scale").
+    # updates of 256 per step, for 42% more time per step, measured by mdd-eval --diagnose).
     batch_size: int = 0  # 0 = train.batch_size (DV: the same batch)
     updates_per_step: int = 1  # inverse dynamics updates per training step (DV: 1)
 
@@ -152,7 +152,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     "cpu": {
         # DV's integer-truncated token positions ("dv") plateau at this budget (maze2d-umaze: 57 at
         # 2k, 5k and 10k steps, the plans jump to a far state at token 1); the full sinusoid
-        # reaches 90 at 2k steps (README, "The cpu profile").
+        # reaches 90 at 2k steps (reports/README.md, the learning curve).
         "planner.time_embedding": "index",
         "planner.d_model": 128,
         "planner.lr": 3e-4,
@@ -169,12 +169,12 @@ PROFILES: dict[str, dict[str, Any]] = {
         "plan.num_envs": 20,
         # Frozen graphs recompile in every evaluating process (inductor does not cache them), and
         # autotuning's GEMM templates cost 53 s of a cold 20-episode kitchen evaluation (183 s
-        # against 130) and 23 s of a warm one, for 5% faster decisions (README, "Performance")
+        # against 130) and 23 s of a warm one, for 5% faster decisions (benchmarks/RESULTS.md)
         "plan.autotune": False,
         "eval.episodes": 20,
     },
     # The quickstart: the cpu profile's networks for 1,500 steps on a 100k-step dataset, one thread
-    # per run so two sweep workers share 2 cores; about 5 minutes, and it learns (README).
+    # per run so two sweep workers share 2 cores; 4-10 minutes on 2 cores, and it learns (README).
     "quick": {
         "planner.time_embedding": "index",
         "data.size": 100_000,
