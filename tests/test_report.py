@@ -291,6 +291,34 @@ def test_committed_tables_are_what_the_committed_ledger_gives(tmp_path):
         assert (tmp_path / name).read_text() == (root / name).read_text(), name
 
 
+def test_a_later_change_to_a_profile_never_regroups_the_ledger(tmp_path, monkeypatch):
+    """Each record keeps the variant it was written with: with the cpu profile's candidates and
+    token positions changed, the committed ledger gives the same tables; a new record's variant
+    is taken against the profile as it is when it is written."""
+    from pathlib import Path
+
+    from mdd import config
+    from mdd.report import ledger, tables
+
+    root = Path(__file__).resolve().parent.parent / "reports"
+    records = ledger.read(root / "runs.jsonl")
+    assert all("variant" in r for r in records)
+    monkeypatch.setitem(config.PROFILES, "cpu", {**config.PROFILES["cpu"], "plan.candidates": 64,
+                                                 "planner.time_embedding": "offset"})
+    assert [tables.variant(r) for r in records] == [r["variant"] for r in records]
+    assert report_main(["tables", "--ledger", str(root / "runs.jsonl"), "--out", str(tmp_path), "--no-figures"]) == 0
+    assert (tmp_path / "table1.md").read_text() == (root / "table1.md").read_text()
+    cfg = config.resolve("cpu").to_dict()
+    new = ledger._record(run_id="r", task="maze2d-umaze", method="mdd", schedule="15x31", profile="cpu", config=cfg,
+                         steps=10, dataset="d.hdf5", generator="mdd.tasks.maze2d", generator_version="1",
+                         dataset_steps=10, commit="c", normalized=[1.0], eval_seed=0, train_seconds=1.0,
+                         eval_seconds=1.0, machine="m", recipe=2)
+    assert new["variant"] == ""  # the profile as it is now
+    plain = next(r for r in records if r["method"] == "mdd" and r["profile"] == "cpu" and r["variant"] == "")
+    legacy = {k: v for k, v in plain.items() if k != "variant"}  # a record from before the field regroups
+    assert "plan.candidates=16" in tables.variant(legacy)
+
+
 def _record(run, mean, recipe=2, commit="0123456789ab", dataset="maze2d-umaze.hdf5", version="1", schedule="15x31"):
     return {"id": f"{run}@100", "task": "maze2d-umaze", "method": "mdd", "schedule": schedule, "profile": "cpu",
             "seed": 0, "steps": 100, "planned_steps": 100, "normalized": [mean, mean + 2.0], "recipe": recipe,

@@ -51,6 +51,7 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
             dataset: str, generator: str, generator_version: str, dataset_steps: int | None, commit: str,
             normalized: list[float], eval_seed: int, train_seconds: float | None, eval_seconds: float | None,
             machine: str, recipe: int | None) -> dict[str, Any]:
+    from mdd.report.tables import variant_of
     from mdd.tasks import get_task
 
     cfg = Config.from_dict(config)
@@ -59,6 +60,7 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
     return {
         "format": FORMAT, "id": f"{run_id}@{steps}", "run_id": run_id, "task": task, "domain": get_task(task).domain,
         "method": method, "schedule": schedule, "profile": profile, "config_hash": config_hash(config),
+        "variant": variant_of(cfg.to_dict(), profile, task, method),  # against the profile as it is today
         "seed": cfg.train.seed, "steps": int(steps), "planned_steps": int(planned),
         "dataset": Path(dataset).name if dataset else "", "dataset_steps": dataset_steps,
         "data_generator": generator, "data_generator_version": generator_version, "commit": commit,

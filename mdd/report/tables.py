@@ -197,20 +197,27 @@ _METHOD_SECTIONS = {"mdd": {"data", "planner", "critic", "invdyn", "train", "pla
 
 
 def variant(rec: dict) -> str:
-    """The record's settings that differ from its profile's (with the task's adjustments), as
-    ``key=value`` joined by spaces; "" for a run of the profile as it stands. Runs of different
-    variants never share a table row or a learning-curve series."""
+    """The record's settings that differ from its profile's, as ``key=value`` joined by spaces;
+    "" for a run of the profile as it stood. Runs of different variants never share a table row
+    or a learning-curve series. A record keeps the variant it was written with (``variant``), so
+    a later change to a profile never regroups it; only records older than that field are
+    compared with today's profiles."""
+    if "variant" in rec:
+        return rec["variant"]
+    return variant_of(rec.get("config"), rec.get("profile", ""), rec.get("task", ""), rec.get("method", "mdd"))
+
+
+def variant_of(config: dict | None, profile: str, task: str, method: str) -> str:
+    """``config``'s settings that differ from ``profile``'s as it is now (with the task's adjustments)."""
     from mdd.config import PROFILES, resolve
 
-    config = rec.get("config")
-    if not config or rec.get("profile") not in PROFILES:
+    if not config or profile not in PROFILES:
         return ""
     try:
-        task = get_task(rec["task"])
-        base = resolve(rec["profile"], task.overrides_for(rec["profile"])).to_dict()
+        base = resolve(profile, get_task(task).overrides_for(profile)).to_dict()
     except MddError:
         return ""
-    sections = _METHOD_SECTIONS.get(rec.get("method", "mdd"), set(base))
+    sections = _METHOD_SECTIONS.get(method, set(base))
     diffs = [f"{s}.{k}={v}" for s, sec in sorted(config.items()) if s in sections for k, v in sorted(sec.items())
              if f"{s}.{k}" not in _NOT_VARIANT and base.get(s, {}).get(k, v) != v]
     return " ".join(diffs)
