@@ -351,7 +351,12 @@ def sweep_main(argv: list[str] | None = None) -> int:
 
         start = time.perf_counter()
         study = run_sweep(opts, ensure_dataset, echo=lambda line: print(line, flush=True))
-        print(f"\n{args.domain} sweep ({len(study.trials)} trials in the study, {time.perf_counter() - start:.0f} s) -> {out}")
+        wall = time.perf_counter() - start
+        from mdd.sweep.runner import trial_seconds
+
+        trained = len(trial_seconds(study))
+        print(f"\n{args.domain} sweep ({len(study.trials)} trials in the study, {trained} trained in {wall:.0f} s: "
+              f"{3600 * trained / max(wall, 1e-9):.1f} trials per hour) -> {out}")
         rows = ranked(study)
         print(format_table(rows))
         failures = failed_trials(study)

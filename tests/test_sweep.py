@@ -159,6 +159,8 @@ def test_a_trial_with_two_seeds_trains_and_scores_both(tmp_path, capsys):
     out = tmp_path / "s"
     assert sweep_main(["maze2d", *SMALL, "--no-ray", "--out", str(out), "--trials", "1", "--seeds", "2",
                        "--episodes", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "1 of 1 trials done" in printed and "1 trained in" in printed and "trials per hour" in printed
     meta = json.loads((out / "sweep.json").read_text())
     (trial,) = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"]).trials
     work = Path(trial.user_attrs["work_dir"]) / "maze2d-umaze"
@@ -246,3 +248,29 @@ def test_rungs_flag_is_checked(capsys, tmp_path):
     space.write_text((Path(__file__).parents[1] / "mdd/sweep/spaces/maze2d.yaml").read_text().replace("rungs: 3", "rungs: 0"))
     err = one_line_error(capsys, sweep_main(["maze2d", "--space", str(space), "--out", str(tmp_path / "s")]))
     assert "fidelity.rungs" in err and not (tmp_path / "s").exists()
+
+
+def optuna_study_of(seconds):
+    study = optuna.create_study(direction="maximize")
+    for s in seconds:
+        trial = study.ask()
+        trial.set_user_attr("seconds", s)
+        study.tell(trial, 1.0)
+    return study
+
+
+def test_the_expected_remaining_time_comes_from_the_measured_trials():
+    from mdd.sweep.runner import expected_remaining
+
+    study = optuna.create_study(direction="maximize")
+    assert expected_remaining(study, 8, 2) == "    0 of 8 trials done"
+    for seconds, attrs in ((100.0, {}), (300.0, {}), (5.0, {"duplicate_of": 0})):  # a duplicate costs nothing
+        trial = study.ask()
+        for k, v in {"seconds": seconds, **attrs}.items():
+            trial.set_user_attr(k, v)
+        study.tell(trial, 1.0)
+    # 5 left on 2 workers: 3 rounds of the 200 s mean
+    assert expected_remaining(study, 8, 2) == "    3 of 8 trials done; about 10 min left (200 s per trial measured, 2 workers)"
+    assert expected_remaining(study, 4, 1).endswith("about 3 min left (200 s per trial measured, 1 worker)")
+    assert "about 70 s left" in expected_remaining(optuna_study_of([70.0]), 2, 1)
+    assert expected_remaining(study, 3, 1) == "    3 of 3 trials done"

@@ -16,6 +16,7 @@ not cover ask/tell studies).
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import time
@@ -513,8 +514,29 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             trial, schedule, _ = running.pop(number)
             _record(study, trial, schedule, outcome, echo)
             _echo_best(study, echo)
+            if results:
+                echo(expected_remaining(study, opts.trials, opts.workers))
         if running and not results:
             heartbeat.tick(study, running)
+
+
+def trial_seconds(study: optuna.Study) -> list[float]:
+    """Wall times of the trials this study trained (duplicates and resampled schedules cost nothing)."""
+    return [float(t.user_attrs["seconds"]) for t in _finished(study)
+            if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
+
+
+def expected_remaining(study: optuna.Study, trials: int, workers: int) -> str:
+    """How long the rest of the sweep should take, from the measured per-trial times."""
+    done, seconds = len(_finished(study)), trial_seconds(study)
+    left = max(trials - done, 0)
+    if not seconds or not left:
+        return f"    {done} of {trials} trials done"
+    mean = sum(seconds) / len(seconds)
+    eta = math.ceil(left / workers) * mean
+    when = f"{eta:.0f} s" if eta < 90 else f"{eta / 60:.0f} min" if eta < 5400 else f"{eta / 3600:.1f} h"
+    return (f"    {done} of {trials} trials done; about {when} left "
+            f"({mean:.0f} s per trial measured, {workers} worker{'s' if workers > 1 else ''})")
 
 
 class _Heartbeat:
