@@ -401,6 +401,17 @@ def report_main(argv: list[str] | None = None) -> int:
                      help="what has been measured: a results ledger (e.g. reports/runs.jsonl) instead of the MLflow store; "
                           "each new evaluation is appended to it")
     _add_device(abl, "where to train and evaluate")
+    ret = sub.add_parser("retire", help="mark ledger records as superseded: kept in the ledger, left out of the tables")
+    ret.add_argument("ids", nargs="+", help="record ids (the ledger's id field, e.g. RUN@2000)")
+    ret.add_argument("--why", required=True, help="the reason, kept in each record (e.g. 're-run at recipe 2')")
+    ret.add_argument("--ledger", type=Path, default=Path("reports") / "runs.jsonl", help="the results ledger")
+
+    def retire_body(args: argparse.Namespace) -> int:
+        from mdd.report import ledger
+
+        marked = ledger.retire(args.ledger, args.ids, args.why)
+        print(f"retired {marked} record(s) in {args.ledger} ({len(args.ids) - marked} already retired)")
+        return 0
 
     def tables_body(args: argparse.Namespace) -> int:
         from mdd.report.build import build
@@ -473,6 +484,6 @@ def report_main(argv: list[str] | None = None) -> int:
         return 0
 
     def body(args: argparse.Namespace) -> int:
-        return {"tables": tables_body, "export": export_body, "ablations": ablations_body}[args.command](args)
+        return {"tables": tables_body, "export": export_body, "ablations": ablations_body, "retire": retire_body}[args.command](args)
 
     return _run("mdd-report", body, parser, argv)

@@ -383,3 +383,23 @@ def test_ablations_read_what_is_measured_from_a_ledger(tmp_path, capsys):
     assert report_main(["ablations", "--domain", "maze2d", "--ledger", str(book), "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "missing: maze2d-umaze 25x31 (cpu)" in out and "missing: maze2d-umaze 17x31" not in out
+
+
+def test_retired_records_stay_in_the_ledger_and_leave_the_tables(tmp_path, capsys):
+    import json
+
+    from mdd.report import ledger, tables
+    from test_cli import one_line_error
+
+    path = tmp_path / "runs.jsonl"
+    path.write_text("".join(json.dumps(_record(r, m)) + "\n" for r, m in (("a", 50.0), ("b", 60.0), ("c", 90.0))))
+    assert report_main(["retire", "c@100", "--why", "re-run at recipe 3", "--ledger", str(path)]) == 0
+    assert "retired 1 record(s)" in capsys.readouterr().out
+    records = ledger.read(path)
+    assert [r.get("retired") for r in records] == [None, None, "re-run at recipe 3"]
+    assert sorted(m.mean for m in tables.measurements(records)) == [51.0, 61.0]
+    before = path.read_bytes()
+    for args, words in [(["retire", "zz@1", "--why", "x"], "has no record 'zz@1'"),
+                        (["retire", "a@100", "--why", " "], "needs a reason")]:
+        assert words in one_line_error(capsys, report_main([*args, "--ledger", str(path)]))
+    assert path.read_bytes() == before

@@ -138,6 +138,31 @@ def append(path: str | os.PathLike, records: Iterable[dict[str, Any]]) -> int:
     return len(new)
 
 
+def retire(path: str | os.PathLike, ids: Iterable[str], why: str) -> int:
+    """Mark records as retired (``"retired": why``): they stay in the ledger, the tables leave
+    them out. Every id must be in the ledger; returns how many were newly marked."""
+    path = Path(path)
+    ids = list(dict.fromkeys(ids))
+    if not why.strip():
+        raise MddError("retiring records needs a reason (--why)")
+    from filelock import FileLock
+
+    with FileLock(str(path) + ".lock"):
+        records = read(path)
+        unknown = sorted(set(ids) - {r["id"] for r in records})
+        if unknown:
+            raise MddError(f"{path} has no record {unknown[0]!r}" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
+        marked = 0
+        for rec in records:
+            if rec["id"] in ids and not rec.get("retired"):
+                rec["retired"], marked = why, marked + 1
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+        with os.fdopen(fd, "w") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in records))
+        os.replace(tmp, path)
+    return marked
+
+
 # -- from an MLflow store -------------------------------------------------------------------
 def _config_from_params(params: dict[str, str]) -> dict:
     cfg = Config()

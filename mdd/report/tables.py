@@ -224,7 +224,8 @@ def variant_of(config: dict | None, profile: str, task: str, method: str) -> str
 
 
 def measurements(records: list[dict], finished_only: bool = True) -> list[Measurement]:
-    ms = [Measurement.from_record(r) for r in records]
+    """The records' measurements; retired records (``mdd-report retire``) are left out."""
+    ms = [Measurement.from_record(r) for r in records if not r.get("retired")]
     return [m for m in ms if m.finished] if finished_only else ms
 
 
