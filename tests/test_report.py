@@ -403,3 +403,15 @@ def test_retired_records_stay_in_the_ledger_and_leave_the_tables(tmp_path, capsy
                         (["retire", "a@100", "--why", " "], "needs a reason")]:
         assert words in one_line_error(capsys, report_main([*args, "--ledger", str(path)]))
     assert path.read_bytes() == before
+
+
+def test_without_a_paper_schedule_mdd_is_the_best_mixed_density_schedule():
+    from mdd.report import tables
+
+    ms = tables.measurements([_record("a", 70.0, schedule="25x31"), _record("b", 60.0, schedule="5x10,20x21"),
+                              _record("c", 50.0)])
+    (mdd,) = [r for r in tables.build_table2(ms)["maze2d"].rows if r.method == "MDD" and r.source == "measured"]
+    assert "5x10,20x21" in mdd.note  # not the higher-scoring uniform 25x31, which is DV-25's row
+    only_uniform = tables.measurements([_record("a", 70.0, schedule="25x31"), _record("c", 50.0)])
+    (mdd,) = [r for r in tables.build_table2(only_uniform)["maze2d"].rows if r.method == "MDD" and r.source == "measured"]
+    assert "no schedule measured" in mdd.note and not any(mdd.cells.values())

@@ -342,6 +342,19 @@ def best_schedule(ms: list[Measurement], domain: str) -> str | None:
     return max(scores, key=scores.get) if scores else None
 
 
+def _mixed(ms: list[Measurement]) -> list[Measurement]:
+    """Runs of mixed-density schedules: without a paper schedule, MDD's row is the best of these
+    (a uniform stride other than DV's is a DV-J ablation, never "MDD")."""
+    out = []
+    for m in ms:
+        try:
+            if not Schedule.parse(m.schedule).is_uniform:
+                out.append(m)
+        except MddError:
+            continue
+    return out
+
+
 def _task_info(domain: str):
     tasks = domain_tasks(domain)
     return str(tasks[0].dv_schedule), tasks[0].paper_schedule, tasks[0].horizon
@@ -361,7 +374,7 @@ def measured_rows_table1(ms: list[Measurement], columns: list[str]) -> list[Row]
             dom = [m for m in group if _domain_of(m.task) == domain]
             best = best_schedule([m for m in dom if m.schedule != dv], domain)
             chosen["DV"][domain] = dv
-            mdd_schedule = paper or best
+            mdd_schedule = paper or best_schedule(_mixed(dom), domain)
             if mdd_schedule:
                 chosen["MDD"][domain] = mdd_schedule
                 if any(m.schedule == mdd_schedule for m in dom):
@@ -411,7 +424,7 @@ def build_table2(ms: list[Measurement]) -> dict[str, Table]:
                 row = _measured_row(f"DV-{j}", [m for m in group if m.schedule == sched], columns, note)
                 if any(row.cells.values()):  # a jump never run in this group gets no row of dashes
                     group_rows.append(row)
-            mdd_schedule = paper or best_schedule([m for m in group if m.schedule != dv], domain)
+            mdd_schedule = paper or best_schedule(_mixed(group), domain)
             group_rows.append(_measured_row("MDD", [m for m in group if m.schedule == mdd_schedule], columns,
                                             f"{note}; {mdd_schedule or 'no schedule measured'}"))
             for row in group_rows:
