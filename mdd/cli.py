@@ -410,7 +410,7 @@ def report_main(argv: list[str] | None = None) -> int:
         from mdd.report import ledger
 
         marked = ledger.retire(args.ledger, args.ids, args.why)
-        print(f"retired {marked} record(s) in {args.ledger} ({len(args.ids) - marked} already retired)")
+        print(f"retired {marked} record(s) in {args.ledger} ({len(set(args.ids)) - marked} already retired)")
         return 0
 
     def tables_body(args: argparse.Namespace) -> int:

@@ -54,11 +54,14 @@ def curves(ms: list[Measurement]) -> dict[str, Curve]:
 
     for task in sorted({m.task for m in ms}):
         planner = [m for m in ms if m.task == task and m.method == "mdd"]
-        keys = sorted({key_of(m) for m in planner})
+        grouped: dict[tuple, list[Measurement]] = {}
+        for m in planner:
+            grouped.setdefault(key_of(m), []).append(m)
+        keys = sorted(grouped)
         dv = str(get_task(task).dv_schedule)
         series, budgets = [], []
         for key in keys:
-            runs = [m for m in planner if key_of(m) == key]
+            runs = grouped[key]
             steps = sorted({m.steps for m in runs})
             if len(steps) < 2 and all(m.finished for m in runs):
                 if key[2] == dv:  # DV's schedule trained to this budget: a point beside its curves
@@ -72,7 +75,7 @@ def curves(ms: list[Measurement]) -> dict[str, Curve]:
         if not series:
             continue
         for key in budgets:
-            runs = [m for m in planner if key_of(m) == key]
+            runs = grouped[key]
             seconds = ({runs[0].steps: sum(m.train_seconds for m in runs) / len(runs)}
                        if all(m.train_seconds is not None for m in runs) else {})
             series.append(Series(_series_label(runs[0], len({_run_of(m) for m in runs}), key[-1]),

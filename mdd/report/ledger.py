@@ -55,12 +55,13 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
     from mdd.tasks import get_task
 
     cfg = Config.from_dict(config)
+    full = cfg.to_dict()
     planned = cfg.bc.steps if method == "bc" else cfg.train.steps
     scores = [round(float(x), 4) for x in normalized]
     return {
         "format": FORMAT, "id": f"{run_id}@{steps}", "run_id": run_id, "task": task, "domain": get_task(task).domain,
         "method": method, "schedule": schedule, "profile": profile, "config_hash": config_hash(config),
-        "variant": variant_of(cfg.to_dict(), profile, task, method),  # against the profile as it is today
+        "variant": variant_of(full, profile, task, method),  # against the profile as it is today
         "seed": cfg.train.seed, "steps": int(steps), "planned_steps": int(planned),
         "dataset": Path(dataset).name if dataset else "", "dataset_steps": dataset_steps,
         "data_generator": generator, "data_generator_version": generator_version, "commit": commit,
@@ -70,7 +71,7 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
         "train_seconds": None if train_seconds is None else round(float(train_seconds), 1),
         "eval_seconds": None if eval_seconds is None else round(float(eval_seconds), 1),
         "machine": machine, "recorded": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "config": cfg.to_dict(),
+        "config": full,
     }
 
 
@@ -130,12 +131,16 @@ def append(path: str | os.PathLike, records: Iterable[dict[str, Any]]) -> int:
         text = path.read_text() if path.exists() else ""
         if text and not text.endswith("\n"):
             text += "\n"
-        text += "".join(json.dumps(r) + "\n" for r in new)  # field order as written: config last
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
+        _replace(path, text + "".join(json.dumps(r) + "\n" for r in new))  # field order as written: config last
     return len(new)
+
+
+def _replace(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename (callers hold the lock)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
 
 
 def retire(path: str | os.PathLike, ids: Iterable[str], why: str) -> int:
@@ -156,10 +161,7 @@ def retire(path: str | os.PathLike, ids: Iterable[str], why: str) -> int:
         for rec in records:
             if rec["id"] in ids and not rec.get("retired"):
                 rec["retired"], marked = why, marked + 1
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-        with os.fdopen(fd, "w") as f:
-            f.write("".join(json.dumps(r) + "\n" for r in records))
-        os.replace(tmp, path)
+        _replace(path, "".join(json.dumps(r) + "\n" for r in records))
     return marked
 
 

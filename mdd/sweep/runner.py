@@ -514,21 +514,21 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             trial, schedule, _ = running.pop(number)
             _record(study, trial, schedule, outcome, echo)
             _echo_best(study, echo)
-            if results:
-                echo(expected_remaining(study, opts.trials, opts.workers))
+            echo(expected_remaining(study, opts.trials, opts.workers))
         if running and not results:
             heartbeat.tick(study, running)
 
 
-def trial_seconds(study: optuna.Study) -> list[float]:
+def trial_seconds(study: optuna.Study, finished: list | None = None) -> list[float]:
     """Wall times of the trials this study trained (duplicates and resampled schedules cost nothing)."""
-    return [float(t.user_attrs["seconds"]) for t in _finished(study)
+    return [float(t.user_attrs["seconds"]) for t in (_finished(study) if finished is None else finished)
             if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
 
 
 def expected_remaining(study: optuna.Study, trials: int, workers: int) -> str:
     """How long the rest of the sweep should take, from the measured per-trial times."""
-    done, seconds = len(_finished(study)), trial_seconds(study)
+    finished = _finished(study)
+    done, seconds = len(finished), trial_seconds(study, finished)
     left = max(trials - done, 0)
     if not seconds or not left:
         return f"    {done} of {trials} trials done"
