@@ -53,6 +53,12 @@ def _profiles() -> list[str]:
     return list(PROFILES)
 
 
+def _domains() -> str:
+    from mdd.tasks import domain_names
+
+    return ", ".join(domain_names())
+
+
 def _quiet() -> None:
     warnings.filterwarnings("ignore")
     os.environ.setdefault("PYTHONWARNINGS", "ignore")
@@ -285,7 +291,7 @@ def eval_main(argv: list[str] | None = None) -> int:
 # -- mdd-sweep ----------------------------------------------------------------------------------
 def sweep_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-sweep", description="Search piecewise jump schedules for a domain with Optuna on Ray.")
-    parser.add_argument("domain", help="maze2d, antmaze or kitchen (a task registry domain)")
+    parser.add_argument("domain", help=f"a registered domain: {_domains()}")
     parser.add_argument("--trials", type=int, default=20, help="trials in the study, references included")
     parser.add_argument("--workers", type=int, default=1, help="trials run concurrently")
     parser.add_argument("--seeds", type=int, default=1, help="training seeds per trial")
@@ -391,7 +397,7 @@ def report_main(argv: list[str] | None = None) -> int:
     exp.add_argument("--ledger", type=Path, default=Path("reports") / "runs.jsonl",
                      help="ledger file (default: reports/runs.jsonl)")
     abl = sub.add_parser("ablations", help="train and evaluate the runs Table 2 still lacks")
-    abl.add_argument("--domain", required=True, help="the domain whose Table 2 runs to complete")
+    abl.add_argument("--domain", required=True, help=f"the domain whose Table 2 runs to complete: {_domains()}")
     abl.add_argument("--profile", default="cpu", choices=_profiles(), help="named settings (mdd/config.py)")
     abl.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default: the profile's)")
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")

@@ -44,11 +44,15 @@ def get_task(name: str) -> Task:
     return _TASKS[name]
 
 
+def domain_names() -> list[str]:
+    _load_all()
+    return sorted({t.domain for t in _TASKS.values()})
+
+
 def domain_tasks(domain: str) -> list[Task]:
     """The domain's benchmark tasks (those its sweeps train and its tables report)."""
     _load_all()
     tasks = [t for t in _TASKS.values() if t.domain == domain and t.benchmark]
     if not tasks:
-        domains = sorted({t.domain for t in _TASKS.values()})
-        raise MddError(f"unknown domain {domain!r}: choose one of {', '.join(domains)}")
+        raise MddError(f"unknown domain {domain!r}: choose one of {', '.join(domain_names())}")
     return sorted(tasks, key=lambda t: t.name)
