@@ -114,7 +114,7 @@ class Compiled:
     """
 
     def __init__(self, module: nn.Module, enabled: bool, device: str | torch.device, inference: bool = False,
-                 autotune: bool = True, gemm: str = "timed"):
+                 autotune: bool = True, gemm: str = "timed", freeze: bool = True):
         self.module = module
         self.gemm = "mkl"  # inductor's own packing; frozen CPU graphs take ``gemm`` (mdd.cpu_gemm)
         self.compiled: Callable | None = None
@@ -123,7 +123,7 @@ class Compiled:
         self.mode: str | None = None
         kind = torch.device(device).type
         if enabled and _can_compile():
-            if inference and kind == "cpu":
+            if inference and kind == "cpu" and freeze:
                 # Fold the weights into the graph (and the bf16 casts with them): an evaluation's
                 # networks never change. With frozen weights inductor's own CPU GEMM templates
                 # (AMX/AVX-512 micro-kernels, bias and activations fused in) can be autotuned
@@ -152,6 +152,11 @@ class Compiled:
 
     def _compile(self) -> None:
         self.compiled = torch.compile(self.module, dynamic=False, mode=self.mode, options=self.options or None)
+
+    @property
+    def frozen(self) -> bool:
+        """Compiled with the weights folded in: a graph only these weights can use."""
+        return self.compiled is not None and bool(self.config.get("freezing"))
 
     @property
     def is_compiled(self) -> bool:

@@ -112,3 +112,6 @@ class BCPolicy:
         if self.state_dims is not None:
             x = x[:, list(self.state_dims)]
         return self.net(self.norm.normalize(x)).cpu().numpy()
+
+    def close(self) -> None:
+        """Nothing to release (an eager network); the planner's ``close`` drops frozen graphs."""

@@ -18,6 +18,7 @@ from mdd.errors import ConfigError
 PRECISIONS = ("auto", "fp32", "bf16")
 GEMM_LIBRARIES = ("timed", "mkl", "onednn")  # plan.gemm (mdd.cpu_gemm)
 SOLVERS = ("ddim", "dpm++2m")
+FREEZE = ("auto", "on", "off")
 TIME_EMBEDDINGS = ("dv", "index", "offset")
 
 
@@ -95,8 +96,13 @@ class PlanConfig:
     num_envs: int = 50  # environments stepped in parallel during evaluation
     solver: str = "ddim"  # reverse process: "ddim" (DV) or "dpm++2m" (DPM-Solver++ 2M, fewer steps)
     precision: str = "auto"  # as train.precision; checkpoints are fp32 and evaluate in either
-    compile: bool = True  # torch.compile the eval networks with frozen weights
-    autotune: bool = True  # CPU: autotune inductor's GEMM templates, C++ wrapper (faster decisions, longer compile)
+    compile: bool = True  # torch.compile the eval networks
+    # CPU: fold the weights into the eval graphs. Frozen graphs recompile in every evaluation (about 9 s
+    # a quick-profile evaluation here, 20 s cold); unfrozen ones take the weights as inputs and compile once
+    # per process and shape, which a sweep worker reuses. auto = frozen where autotune is on (its GEMM
+    # templates need frozen weights); on Zen 3 fp32 without autotune both decide equally fast.
+    freeze: str = "auto"  # "auto", "on" or "off"
+    autotune: bool = True  # CPU, frozen graphs: autotune inductor's GEMM templates, C++ wrapper (faster decisions, longer compile)
     gemm: str = "timed"  # CPU fp32 frozen Linears: "timed" (MKL or oneDNN, faster per shape), "mkl", "onednn"
     keep_freed_memory: bool = True  # as train.keep_freed_memory, for an evaluating process
 
@@ -298,6 +304,7 @@ def _check(cfg: Config) -> None:
             raise ConfigError(f"config value {key}={d} must be a multiple of 32 (heads = d_model/64)")
     choices = {"train.precision": (cfg.train.precision, PRECISIONS), "plan.precision": (cfg.plan.precision, PRECISIONS),
                "plan.solver": (cfg.plan.solver, SOLVERS), "plan.gemm": (cfg.plan.gemm, GEMM_LIBRARIES),
+               "plan.freeze": (cfg.plan.freeze, FREEZE),
                "critic.lr_schedule": (cfg.critic.lr_schedule, ("constant", "cosine"))}
     for key, (value, allowed) in choices.items():
         if value not in allowed:

@@ -103,8 +103,11 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
     episodes = episodes or cfg.eval.episodes
     ref = task.reference_scores()
     start = time.perf_counter()
-    raw = task.run_episodes(planner, episodes, seed=seed, num_envs=num_envs or cfg.plan.num_envs,
-                            progress=progress)
+    try:
+        raw = task.run_episodes(planner, episodes, seed=seed, num_envs=num_envs or cfg.plan.num_envs,
+                                progress=progress)
+    finally:
+        planner.close()
     normalized = np.asarray(ref.normalize(raw), dtype=float)
     result = EvalResult(
         task=task.name, schedule=state["schedule"], episodes=episodes,

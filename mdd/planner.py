@@ -10,6 +10,11 @@ from mdd.agent import Agent
 from mdd.data.windows import Normalizer, inverse_dynamics_features
 
 
+def frozen_graphs(cfg) -> bool:
+    """Whether ``plan`` config ``cfg`` folds the weights into its CPU graphs (``plan.freeze``)."""
+    return cfg.freeze == "on" or (cfg.freeze == "auto" and cfg.autotune)
+
+
 def select_best(plans: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     """plans (n, N, H, D), values (n, N) -> the critic's argmax plan of each environment (n, H, D)."""
     best = values.argmax(dim=1)
@@ -19,8 +24,8 @@ def select_best(plans: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
 class MCSSPlanner:
     """A batched policy: observations (n, obs_dim) -> actions (n, act_dim), replanning every call.
 
-    The networks run in ``plan.precision`` and, with ``plan.compile``, through torch.compile
-    with frozen weights. A batch smaller than the largest one seen so far is padded to it, so
+    The networks run in ``plan.precision`` and, with ``plan.compile``, through torch.compile,
+    with frozen weights where ``plan.freeze`` says (``frozen_graphs``). A batch smaller than the largest one seen so far is padded to it, so
     the compiled graphs keep one shape for a whole evaluation (no recompiles at the last,
     partial batch of episodes).
     """
@@ -39,10 +44,20 @@ class MCSSPlanner:
         nets = (agent.planner_ema.model, agent.critic, agent.invdyn_ema.model)
         for model in nets:
             model.eval()
+        freeze = frozen_graphs(cfg)
         self.denoiser, self.critic, self.invdyn = (
-            accel.Compiled(m, cfg.compile, self.device, inference=True, autotune=cfg.autotune, gemm=cfg.gemm)
+            accel.Compiled(m, cfg.compile, self.device, inference=True, autotune=cfg.autotune and freeze,
+                           gemm=cfg.gemm, freeze=freeze)
             for m in nets)
         self.batch = 0
+
+    def close(self) -> None:
+        """Drop this planner's frozen graphs from torch.compile's caches. Each holds these weights as
+        constants, no later planner can use it, and every one counts against dynamo's recompile limit
+        (8 per network): past it a long-lived process (a sweep worker) would decide eagerly, 1.5x
+        slower at the quick profile. Unfrozen graphs stay, for the next planner of the same shapes."""
+        if any(net.frozen for net in (self.denoiser, self.critic, self.invdyn)):
+            torch.compiler.reset()
 
     @torch.no_grad()
     def plan(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from mdd.agent import Agent
@@ -88,3 +89,60 @@ def test_planning_precision_and_solver_come_from_the_config():
     assert planner.dtype is torch.bfloat16 and 0 < (bf16 - dpm).abs().max() < 0.05 * dpm.abs().max(), \
         "plan.precision=bf16 not used (or not the same plans to bf16's precision)"
     assert bf16.dtype == torch.float32 and values.shape == (2, 3) and torch.isfinite(bf16).all()
+
+
+def test_plan_freeze_decides_which_eval_graphs_fold_their_weights():
+    """auto: frozen where GEMM autotuning is on (its templates need frozen weights), else weights as
+    inputs, which the next planner of the same shapes reuses; on and off force it."""
+    from mdd.planner import frozen_graphs
+
+    cases = {("auto", True): True, ("auto", False): False, ("on", False): True, ("off", True): False}
+    for (freeze, autotune), frozen in cases.items():
+        cfg = resolve("smoke", overrides={"plan.freeze": freeze, "plan.autotune": autotune, "plan.compile": True})
+        assert frozen_graphs(cfg.plan) is frozen, (freeze, autotune)
+        agent = Agent(cfg, Schedule.parse("2x4"), 3, 2)
+        planner = MCSSPlanner(agent, Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0))
+        nets = (planner.denoiser, planner.critic, planner.invdyn)
+        assert all(bool(n.config.get("freezing")) is frozen for n in nets), (freeze, autotune)
+        assert all(bool(n.config.get("max_autotune")) is (frozen and autotune) for n in nets), (freeze, autotune)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("freeze", ["on", "off"])
+def test_nine_evaluations_in_one_process_stay_compiled(freeze):
+    """A sweep worker evaluates again and again. Frozen graphs are dropped when their evaluation
+    closes (each holds its weights and counts against dynamo's recompile limit of 8, past which it
+    decides eagerly); unfrozen ones are compiled once and reused. Either way every one of nine
+    planners decides as the eager network does, and the recompile limit is never hit."""
+    import logging
+
+    class Records(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.WARNING)
+            self.messages = []
+
+        def emit(self, record):
+            self.messages.append(record.getMessage())
+
+    records, dynamo_log = Records(), logging.getLogger("torch._dynamo")  # it does not propagate to the root
+    dynamo_log.addHandler(records)
+    obs = torch.linspace(-1, 1, 12).view(4, 3)
+    try:
+        for n in range(9):
+            torch.manual_seed(n)
+            agent = smoke_agent()
+            with torch.no_grad():
+                for p in agent.planner_ema.model.parameters():
+                    p.normal_(0, 0.2)
+            agent.cfg = resolve("smoke", overrides={"plan.candidates": 8, "plan.compile": True, "plan.freeze": freeze,
+                                                    "plan.autotune": False, "plan.precision": "fp32"})
+            norm = Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0)
+            compiled = MCSSPlanner(agent, norm, seed=n)
+            assert compiled.denoiser.is_compiled and compiled.denoiser.frozen is (freeze == "on")
+            agent.cfg = resolve("smoke", overrides={"plan.candidates": 8, "plan.compile": False, "plan.precision": "fp32"})
+            eager = MCSSPlanner(agent, norm, seed=n)
+            torch.testing.assert_close(compiled.act(obs), eager.act(obs), atol=1e-5, rtol=0)
+            compiled.close()
+    finally:
+        dynamo_log.removeHandler(records)
+    assert not [m for m in records.messages if "recompile_limit" in m]
