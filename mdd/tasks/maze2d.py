@@ -119,6 +119,9 @@ class Maze2DTask(Task):
                 reached = np.linalg.norm(obs[:, :2] - goal_xy, axis=1) <= GOAL_RADIUS
                 arrival[(arrival < 0) & reached] = t
                 bar.update(len(ids))
+                if (arrival >= 0).all():  # every score is fixed at arrival: the rest cannot change it
+                    bar.update(len(ids) * (self.episode_steps - 1 - t))
+                    break
             scores[ids] = np.where(arrival >= 0, self.episode_steps - arrival, 0)
         return scores
 
