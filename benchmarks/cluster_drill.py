@@ -350,7 +350,7 @@ def run(args) -> dict:
         heads = [line for line in lines if " attempt " in line]
         resumes = [line for line in lines if "resumed from step" in line]
         print("     " + "\n     ".join(lines), flush=True)
-        check(len(heads) == 2, f"trial {victim.name} ran twice (killed, then retried by Ray): {len(heads)} attempts")
+        check(len(heads) == 2, f"trial {victim.name} ran twice (killed, then run again on its restarted worker): {len(heads)} attempts")
         check(any(f"resumed from step {killed_at} " in line for line in resumes),
               f"its second attempt resumed from its last checkpoint, step {killed_at}")
         number = int(victim.name)

@@ -214,3 +214,74 @@ def test_four_workers_on_the_local_sqlite_defaults_lose_nothing(tmp_path, monkey
         assert steps and len(steps) == len(set(steps)) == max(steps)  # every step's loss, once
     assert sum(r.data.tags.get("mdd.kind") == "sweep" for r in runs) == 1
 
+
+
+class _FakeRay:
+    """Enough of Ray for RayExecutor: every call's result is ready at once; ``lose`` calls raise
+    what a dead actor's call raises (anything but the trial's own RayTaskError)."""
+
+    def __init__(self, lose: int):
+        self.lose, self.calls, self.killed = lose, [], []
+
+    def wait(self, refs, num_returns, timeout):
+        return refs[:num_returns], refs[num_returns:]
+
+    def get(self, ref):
+        spec, handle = ref.call
+        if len(self.calls) <= self.lose:
+            raise ConnectionError("ActorUnavailableError: The actor is temporarily unavailable: RpcError")
+        return f"result of trial {spec.number} on {handle.name}"
+
+    def kill(self, handle):
+        self.killed.append(handle)
+
+
+class _FakeWorker:
+    def __init__(self, ray, name):
+        self.ray, self.name = ray, name
+        self.run = self
+
+    def remote(self, spec, reporter):
+        self.ray.calls.append((spec.number, self.name))
+        return _Ref((spec, self))
+
+
+class _Ref:
+    def __init__(self, call):
+        self.call = call
+
+
+def _executor(lose: int, lines: list):
+    ex = object.__new__(runner.RayExecutor)
+    ex.ray, ex.echo, ex.reporter = _FakeRay(lose), lines.append, "reporter"
+    ex.idle, ex.refs, ex.waiting = [_FakeWorker(ex.ray, "worker-a")], {}, []
+    return ex
+
+
+def _poll_until_done(ex):
+    for _ in range(20):
+        if out := ex.poll():
+            return out
+    raise AssertionError("no result")
+
+
+def test_a_trial_whose_worker_is_lost_runs_again_on_it_after_a_pause(monkeypatch):
+    """The actor Ray restarts gets the trial again (from its checkpoints) once per RETRY_DELAYS, before
+    the driver ever sees WorkerLost: calls to a killed node's actors fail at once until Ray declares it dead."""
+    monkeypatch.setattr(runner, "RETRY_DELAYS", (0.0, 0.0, 0.0))
+    spec = runner.TrialSpec(number=7, schedule="15x31", tasks=[], datasets={}, profile="smoke")
+    lines = []
+    ex = _executor(lose=2, lines=lines)
+    ex.submit(spec)
+    ((number, result),) = _poll_until_done(ex)
+    assert (number, result) == (7, "result of trial 7 on worker-a")
+    assert ex.ray.calls == [(7, "worker-a")] * 3 and len(ex.idle) == 1
+    assert sum("lost its worker" in line and "running it again" in line for line in lines) == 2
+
+    ex = _executor(lose=99, lines=[])
+    ex.submit(spec)
+    ((number, result),) = _poll_until_done(ex)
+    assert isinstance(result, WorkerLost) and "lost 4 times" in str(result)
+    assert len(ex.ray.calls) == 4 and len(ex.idle) == 1  # the worker serves the re-enqueued trial
+    ex.shutdown()
+    assert ex.ray.killed[-1] == "reporter" and len(ex.ray.killed) == 2

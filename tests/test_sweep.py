@@ -274,3 +274,10 @@ def test_the_expected_remaining_time_comes_from_the_measured_trials():
     assert expected_remaining(study, 4, 1).endswith("about 3 min left (200 s per trial measured, 1 worker)")
     assert "about 70 s left" in expected_remaining(optuna_study_of([70.0]), 2, 1)
     assert expected_remaining(study, 3, 1) == "    3 of 3 trials done"
+    # a running trial has had 190 of its 200 s measured: it ends in 10 s; the trials not started queue
+    # on the worker free first
+    assert expected_remaining(study, 4, 2, running=[190.0]).endswith("about 10 s left (200 s per trial measured, 2 workers)")
+    assert "about 3 min left" in expected_remaining(study, 5, 2, running=[190.0])  # 200 s on the idle worker
+    assert "about 4 min left" in expected_remaining(study, 6, 2, running=[190.0])  # and 10 + 200 s on the other
+    assert "about 7 min left" in expected_remaining(study, 7, 2, running=[190.0])  # and 200 + 200 s on the first
+    assert "about 70 s left" in expected_remaining(optuna_study_of([70.0]), 3, 2, running=[65.0])

@@ -7,10 +7,11 @@ schedules re-enqueued to continue from their checkpoints.
 
 On a cluster of several nodes (``--address``) every trial may run anywhere: the study and the
 MLflow store must be servers every node reaches, and the trials' directories (checkpoints,
-eval.json, datasets) live under ``--storage-path``, a directory every node mounts. A trial whose
-node dies is retried by Ray from its last checkpoint in the same MLflow run; one whose retries
-are spent is marked failed by the driver and its schedule re-enqueued (Optuna's heartbeat does
-not cover ask/tell studies).
+eval.json, datasets) live under ``--storage-path``, a directory every node mounts. Trials run on
+long-lived workers (Ray actors, ``RayExecutor``); a trial whose worker or node dies runs again on
+the worker Ray restarts, from its last checkpoint in the same MLflow run; one whose retries are
+spent is marked failed by the driver and its schedule re-enqueued (Optuna's heartbeat does not
+cover ask/tell studies).
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from mdd.tasks import domain_tasks
 
 SWEEP_FILE = "sweep.json"
 MAX_RESAMPLES = 200  # consecutive constraint violations before the space is declared impossible
-MAX_REQUEUES = 2  # times a schedule whose worker was lost (Ray's retries spent) is enqueued again
+MAX_REQUEUES = 2  # times a schedule whose worker was lost (its retries spent) is enqueued again
+RETRY_DELAYS = (10.0, 30.0, 60.0)  # seconds before a trial whose worker was lost runs again, per loss
 
 
 @dataclass
@@ -135,7 +137,7 @@ class InProcessExecutor:
 
 
 class WorkerLost(MddError):
-    """A trial's worker or node died and Ray's retries are spent: the trial did not fail on its own."""
+    """A trial's worker or node died and its retries are spent: the trial did not fail on its own."""
 
 
 class RayCluster:
@@ -246,39 +248,88 @@ def trial_device(cfg, cluster: RayCluster | None) -> tuple[str, float]:
 
 
 class RayExecutor:
-    def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, cpus: int, gpus: float):
+    """Trials on long-lived Ray actors, one per worker slot, each serving trial after trial.
+
+    A worker keeps its process, so the graphs torch.compile built for one trial serve the next of
+    the same shapes (training graphs, and evaluation graphs that take the weights as inputs): a new
+    shape compiles once per worker, not once per trial. (Ray's plain tasks reuse a CPU worker's
+    process too, but start a fresh one for every GPU task.) A worker whose process or node dies is
+    restarted by Ray, and its trial is run there again after a pause (``RETRY_DELAYS``; until Ray
+    has declared a killed node dead, calls to its actors fail at once), continuing from the trial's
+    checkpoints; a trial whose retries are spent comes back as WorkerLost for the driver to re-enqueue.
+    """
+
+    def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, cpus: int, gpus: float,
+                 workers: int, echo: Callable[[str], None] = print):
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         ray = self.ray = cluster.ray
+        self.echo = echo
         node = ray.get_runtime_context().get_node_id()
         # The reporter talks to the study's storage, which lives beside the driver.
         self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name)
-        self.remote = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=2)(_remote_trial)
-        self.refs: dict[Any, int] = {}
+        worker = ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=-1, max_task_retries=0)(TrialWorker)
+        self.idle = [worker.remote() for _ in range(workers)]
+        self.refs: dict[Any, tuple[TrialSpec, Any, int]] = {}  # in flight: ref -> (spec, its worker, losses so far)
+        self.waiting: list[tuple[float, TrialSpec, Any, int]] = []  # lost, to run again at a time
 
     def submit(self, spec: TrialSpec) -> None:
-        self.refs[self.remote.remote(spec, self.reporter)] = spec.number
+        if not self.idle:
+            raise MddError("no idle sweep worker: the driver submitted more trials than --workers")
+        self._call(spec, self.idle.pop(), 0)
+
+    def _call(self, spec: TrialSpec, handle, losses: int) -> None:
+        self.refs[handle.run.remote(spec, self.reporter)] = (spec, handle, losses)
 
     def poll(self):
+        now = time.monotonic()
+        for item in [w for w in self.waiting if w[0] <= now]:
+            self.waiting.remove(item)
+            self._call(*item[1:])
         if not self.refs:
+            if self.waiting:
+                time.sleep(min(5.0, max(0.0, min(w[0] for w in self.waiting) - now)))
             return []
         from ray.exceptions import RayTaskError
 
         done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=5.0)
         out = []
         for ref in done:
-            number = self.refs.pop(ref)
+            spec, handle, losses = self.refs.pop(ref)
             try:
-                out.append((number, self.ray.get(ref)))
+                out.append((spec.number, self.ray.get(ref)))
             except RayTaskError as exc:  # the trial's own error
-                out.append((number, getattr(exc, "cause", None) or exc))
-            except Exception as exc:  # its worker or node was lost, and Ray's retries with it
-                out.append((number, WorkerLost(f"{exc.__class__.__name__}: {str(exc).splitlines()[0][:200]}")))
+                out.append((spec.number, getattr(exc, "cause", None) or exc))
+            except Exception as exc:  # its worker or node was lost
+                why = f"{exc.__class__.__name__}: {str(exc).splitlines()[0][:200]}"
+                if losses < len(RETRY_DELAYS):
+                    delay = RETRY_DELAYS[losses]
+                    self.echo(f"trial {spec.number:>3} {spec.schedule:<24} lost its worker ({why[:120]}): "
+                              f"running it again in {delay:.0f} s, from its checkpoints")
+                    self.waiting.append((time.monotonic() + delay, spec, handle, losses + 1))
+                    continue
+                out.append((spec.number, WorkerLost(f"{why} (lost {losses + 1} times)")))
+            self.idle.append(handle)  # a restarted actor serves the next trial as well
         return out
 
     def shutdown(self) -> None:
-        pass
+        lost = [h for _, _, h, _ in self.waiting]
+        for handle in [*self.idle, *(h for _, h, _ in self.refs.values()), *lost, self.reporter]:
+            self.ray.kill(handle)  # on a cluster that outlives the sweep, free the workers' CPUs and GPUs
+        self.idle, self.refs, self.waiting = [], {}, []
+
+
+class TrialWorker:
+    """Ray actor: runs one trial at a time in a process that lives as long as the sweep."""
+
+    def __init__(self):
+        import warnings
+
+        warnings.filterwarnings("ignore")
+
+    def run(self, spec: TrialSpec, reporter_handle) -> TrialResult:
+        return run_trial(spec, _ActorReporter(reporter_handle))
 
 
 class _StorageReporter:
@@ -305,13 +356,6 @@ class _ActorReporter:
         import ray
 
         return ray.get(self.handle.report.remote(number, value, step))
-
-
-def _remote_trial(spec: TrialSpec, reporter_handle) -> TrialResult:
-    import warnings
-
-    warnings.filterwarnings("ignore")
-    return run_trial(spec, _ActorReporter(reporter_handle))
 
 
 # -- the driver ------------------------------------------------------------------------------
@@ -440,7 +484,8 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         meta["mlflow_run_id"] = parent.run_id
         _write_meta(opts.out, meta)
         reporter = LocalReporter(study)
-        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], cpus, gpus) if cluster is not None
+        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], cpus, gpus, opts.workers, echo)
+                              if cluster is not None
                               else InProcessExecutor(reporter))
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
         try:
@@ -514,7 +559,8 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             trial, schedule, _ = running.pop(number)
             _record(study, trial, schedule, outcome, echo)
             _echo_best(study, echo)
-            echo(expected_remaining(study, opts.trials, opts.workers))
+            now = time.perf_counter()
+            echo(expected_remaining(study, opts.trials, opts.workers, [now - r[2] for r in running.values()]))
         if running and not results:
             heartbeat.tick(study, running)
 
@@ -525,15 +571,21 @@ def trial_seconds(study: optuna.Study, finished: list | None = None) -> list[flo
             if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
 
 
-def expected_remaining(study: optuna.Study, trials: int, workers: int) -> str:
-    """How long the rest of the sweep should take, from the measured per-trial times."""
+def expected_remaining(study: optuna.Study, trials: int, workers: int, running: list[float] = ()) -> str:
+    """How long the rest of the sweep should take, from the measured per-trial times: each running
+    trial (``running``: the seconds each has run so far) needs the mean less what it has had, and
+    the trials not started yet queue on the workers as they free up."""
     finished = _finished(study)
     done, seconds = len(finished), trial_seconds(study, finished)
     left = max(trials - done, 0)
     if not seconds or not left:
         return f"    {done} of {trials} trials done"
     mean = sum(seconds) / len(seconds)
-    eta = math.ceil(left / workers) * mean
+    free = sorted([max(mean - ran, 0.0) for ran in running][:workers] + [0.0] * max(workers - len(running), 0))
+    for _ in range(max(left - len(running), 0)):  # the next trial starts on the worker free first
+        free[0] += mean
+        free.sort()
+    eta = max(free)
     when = f"{eta:.0f} s" if eta < 90 else f"{eta / 60:.0f} min" if eta < 5400 else f"{eta / 3600:.1f} h"
     return (f"    {done} of {trials} trials done; about {when} left "
             f"({mean:.0f} s per trial measured, {workers} worker{'s' if workers > 1 else ''})")

@@ -5,7 +5,8 @@ so hopeless schedules stop early and the full budget goes to promising ones. Eac
 trains in its own run directory, so a retried or resumed trial continues from its checkpoints,
 and in the MLflow run its first attempt opened (``trial.json``). Every attempt appends a line to
 ``attempts.log`` in the trial's directory: the node and process it ran in, and the step each
-task's training continued from.
+task's training continued from. ``spec.json`` holds the trial as the sweep specified it
+(``TrialSpec.load``), to run it again elsewhere or alone.
 """
 
 from __future__ import annotations
@@ -54,6 +55,18 @@ class TrialSpec:
     parent_run_id: str | None = None
     track: bool = True
 
+    def save(self, path: Path) -> None:
+        tmp = path.with_name(path.name + ".partial")
+        tmp.write_text(json.dumps(asdict(self), indent=1, sort_keys=True))
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "TrialSpec":
+        """A trial as its sweep specified it (its ``spec.json``), to run again, e.g. alone."""
+        data = json.loads(Path(path).read_text())
+        data["datasets"] = {name: DatasetRef(**ref) for name, ref in data["datasets"].items()}
+        return cls(**data)
+
 
 @dataclass
 class TrialResult:
@@ -89,6 +102,7 @@ def _summaries(per_task: dict[str, list[float]]) -> tuple[float, float, dict[str
 
 TRIAL_FILE = "trial.json"
 ATTEMPTS_FILE = "attempts.log"
+SPEC_FILE = "spec.json"
 
 
 def _node() -> str:
@@ -145,6 +159,7 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
         task.validate_schedule(schedule)
     work = Path(spec.work_dir)
     attempt = _Attempt(work, spec.number)
+    spec.save(work / SPEC_FILE)
     datasets = {t.name: spec.datasets[t.name].open(t) for t in tasks}
     cfgs = {(t.name, seed): resolve(spec.profile, t.overrides_for(spec.profile), {**spec.overrides, "train.seed": seed})
             for t in tasks for seed in spec.seeds}
