@@ -1,0 +1,207 @@
+"""Sweep throughput: trials per hour of one mdd-sweep command under two commits, cold and warm caches.
+
+Each commit is checked out into a scratch worktree (outside this repository) and runs the same
+sweep in its own folder, in this order: baseline cold, change cold, baseline warm, change warm.
+"Cold" starts from empty compile caches (inductor's, and the one mdd's CPU kernels are built
+into, as on a fresh machine); "warm" reuses the caches its own cold run left. Both
+commits read one dataset, generated before any timing. With ``--quickstart`` the README's main
+job also runs under each commit, cold. With ``--breakdown`` a probe measures, in one process per
+commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
+a second trainer in the process), an evaluation's first decision (the 1st, 2nd and 9th
+evaluation in the process: dynamo's recompile limit is 8) and the steady step and decision.
+
+    python benchmarks/bench_sweep.py --baseline 12f9cde --change HEAD --json sweep.json
+    python benchmarks/bench_sweep.py --preset full --quickstart      # the issue's command as it is
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SWEEP = ["maze2d", "--profile", "quick", "--tasks", "maze2d-umaze", "--trials", "8", "--workers", "2"]
+PRESETS = {
+    # the quick profile as it is: about 45 minutes per arm on 2 cores
+    "full": [],
+    # the same sweep, compiling the same graphs, with less steady work per trial: 300 training
+    # steps, 5 DDIM steps per decision, 2 episodes per evaluation (3 evaluations per trial)
+    "short": ["--set", "train.steps=300", "--set", "plan.sampling_steps=5", "--set", "eval.rung_episodes=2",
+              "--episodes", "2"],
+}
+QUICKSTART = ["maze2d", "--profile", "quick", "--tasks", "maze2d-umaze", "--trials", "2", "--workers", "2",
+              "--rungs", "1"]
+
+PROBE = r"""
+import json, sys, tempfile, time
+from pathlib import Path
+import torch
+from mdd import checkpoint
+from mdd.cli import resolve_dataset
+from mdd.config import resolve
+from mdd.evaluate import load_policy
+from mdd.schedule import Schedule
+from mdd.tasks import get_task
+from mdd.train import Trainer
+
+task = get_task("maze2d-umaze")
+ds, _ = resolve_dataset(task, None, 100_000, progress=False)
+out = {}
+for label in ("first", "second"):
+    cfg = resolve("quick", task.overrides_for("quick"), {"train.seed": 0})
+    trainer = Trainer(task, Schedule.parse("15x31" if label == "first" else "5x10,20x21"), cfg, ds)
+    t0 = time.perf_counter(); trainer.train_step(); t1 = time.perf_counter()
+    for _ in range(3): trainer.train_step()
+    t2 = time.perf_counter()
+    for _ in range(20): trainer.train_step()
+    out[f"train_first_step_s/{label} trainer"] = t1 - t0
+    out[f"train_step_ms/{label} trainer"] = (time.perf_counter() - t2) / 20 * 1000
+run = Path(tempfile.mkdtemp())
+obs = torch.randn(10, 4)
+for n in range(1, 10):
+    trainer.train_step()
+    checkpoint.save(trainer.state_dict({}), run / checkpoint.NAME)
+    policy = load_policy(run)[0]
+    t0 = time.perf_counter(); policy.act(obs); t1 = time.perf_counter()
+    for _ in range(5): policy.act(obs)
+    if n in (1, 2, 9):
+        out[f"eval_first_decision_s/evaluation {n}"] = t1 - t0
+        out[f"decision_ms/evaluation {n}"] = (time.perf_counter() - t1) / 5 * 1000
+    if hasattr(policy, "close"):
+        policy.close()
+print(json.dumps(out))
+"""
+
+
+def sh(*args: str, cwd: Path | None = None) -> str:
+    return subprocess.run(args, cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
+
+
+def checkout(rev: str, where: Path) -> tuple[Path, str]:
+    commit = sh("git", "rev-parse", "--short", rev, cwd=REPO)
+    path = where / f"src-{commit}"
+    if not path.exists():
+        sh("git", "worktree", "add", "--detach", str(path), commit, cwd=REPO)
+    return path, commit
+
+
+def env_for(src: Path, cache: Path, data: Path, home: Path) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(src), "TORCHINDUCTOR_CACHE_DIR": str(cache / "inductor"),
+            "TORCH_EXTENSIONS_DIR": str(cache / "extensions"), "MDD_DATA_DIR": str(data),
+            "MLFLOW_TRACKING_URI": f"sqlite:///{home / 'mlflow.db'}", "PYTHONWARNINGS": "ignore",
+            "RAY_ADDRESS": "", "TQDM_DISABLE": "1"}
+
+
+def run_sweep(src: Path, args: list[str], cache: Path, data: Path, home: Path, log: Path) -> dict:
+    """One mdd-sweep in a fresh folder ``home``: its wall time and what its study recorded."""
+    home.mkdir(parents=True)
+    out = home / "sweep"
+    code = "import sys; from mdd.cli import sweep_main; sys.exit(sweep_main(sys.argv[1:]))"
+    start = time.perf_counter()
+    with open(log, "w") as f:
+        proc = subprocess.run([sys.executable, "-c", code, *args, "--out", str(out)], cwd=home, stdout=f,
+                              stderr=subprocess.STDOUT, env=env_for(src, cache, data, home))
+    wall = time.perf_counter() - start
+    if proc.returncode:
+        raise SystemExit(f"mdd-sweep failed under {src.name} (exit {proc.returncode}): see {log}")
+    import optuna
+
+    meta = json.loads((out / "sweep.json").read_text())
+    study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
+    trained = [t for t in study.trials if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
+    return {"wall_s": wall, "trained": len(trained), "trials_per_hour": 3600 * len(trained) / wall,
+            "trial_s": sorted(round(t.user_attrs["seconds"], 1) for t in trained),
+            "scores": {t.user_attrs["schedule"]: round(t.value, 2) for t in trained if t.value is not None}}
+
+
+def probe(src: Path, cache: Path, data: Path, home: Path) -> dict:
+    home.mkdir(parents=True, exist_ok=True)
+    env = {**env_for(src, cache, data, home), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", PROBE], cwd=home, capture_output=True, text=True, env=env)
+    if proc.returncode:
+        raise SystemExit(f"the probe failed under {src.name}: {proc.stderr[-1500:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def machine() -> str:
+    try:
+        name = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        name = "unknown CPU"
+    return f"{name}, {os.cpu_count()} cores"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--baseline", default="12f9cde", help="the commit to measure against")
+    p.add_argument("--change", default="HEAD", help="the commit with the change")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="short", help="the sweep's settings beyond SWEEP")
+    p.add_argument("--caches", default="cold,warm", help="which cache states to run the sweep in, in order (none: skip it)")
+    p.add_argument("--quickstart", action="store_true", help="also time the README's main job, cold, under each")
+    p.add_argument("--breakdown", action="store_true", help="also probe compile and steady costs under each")
+    p.add_argument("--work", type=Path, default=None, help="scratch folder (default: a new temporary one)")
+    p.add_argument("--json", type=Path, default=None, help="write every figure here")
+    args = p.parse_args(argv)
+    caches = [c for c in args.caches.split(",") if c and c != "none"]
+    if not set(caches) <= {"cold", "warm"}:
+        p.error(f"--caches {args.caches!r}: a comma-separated choice of cold, warm (or none)")
+    work = args.work or Path(tempfile.mkdtemp(prefix="mdd-bench-sweep-"))
+    work.mkdir(parents=True, exist_ok=True)
+    revs = {label: checkout(rev, work) for label, rev in (("baseline", args.baseline), ("change", args.change))}
+    data = work / "data"
+    sweep_args = SWEEP + PRESETS[args.preset]
+    print(f"machine: {machine()}; sweep: mdd-sweep {' '.join(sweep_args)}", flush=True)
+    # the dataset and reference scores once, before any timing, so no arm pays for them
+    prep = subprocess.run([sys.executable, "-c", "from mdd.cli import resolve_dataset; from mdd.tasks import get_task; "
+                           "t = get_task('maze2d-umaze'); resolve_dataset(t, None, 100_000, progress=False); "
+                           "t.reference_scores()"], env=env_for(revs["change"][0], work / "prep-cache", data, work),
+                          capture_output=True, text=True)
+    if prep.returncode:
+        raise SystemExit(f"dataset preparation failed: {prep.stderr[-1000:]}")
+    results: dict = {"machine": machine(), "sweep": sweep_args, "commits": {k: v[1] for k, v in revs.items()},
+                     "date": time.strftime("%Y-%m-%d"), "runs": {}}
+    for cache_state in caches:
+        for label, (src, commit) in revs.items():
+            cache = work / f"caches-{commit}"
+            if cache_state == "cold":
+                shutil.rmtree(cache, ignore_errors=True)
+            name = f"{label} {cache_state}"
+            home = work / f"{label}-{cache_state}-{time.strftime('%H%M%S')}"
+            r = run_sweep(src, sweep_args, cache, data, home, work / f"{label}-{cache_state}.log")
+            results["runs"][name] = r | {"commit": commit}
+            print(f"{name:<16} {commit}: {r['trained']} trials in {r['wall_s']:.0f} s = {r['trials_per_hour']:.1f} "
+                  f"trials/hour; trial s {r['trial_s']}", flush=True)
+    if args.quickstart:
+        for label, (src, commit) in revs.items():
+            cache = work / f"quickstart-caches-{commit}"
+            shutil.rmtree(cache, ignore_errors=True)
+            home = work / f"quickstart-{label}"
+            r = run_sweep(src, QUICKSTART, cache, data, home, work / f"quickstart-{label}.log")
+            results["runs"][f"quickstart {label}"] = r | {"commit": commit}
+            print(f"quickstart {label:<8} {commit}: {r['wall_s']:.0f} s; scores {r['scores']}", flush=True)
+    if args.breakdown:
+        for label, (src, commit) in revs.items():
+            results[f"breakdown {label}"] = b = probe(src, work / f"caches-{commit}", data, work / f"probe-{label}")
+            print(f"breakdown {label:<8} {commit}: " + "; ".join(f"{k} {v:.2f}" for k, v in b.items()), flush=True)
+    print()
+    print("| run | commit | trials | wall s | trials/hour | vs baseline |")
+    print("|---|---|---|---|---|---|")
+    for name, r in results["runs"].items():
+        base = results["runs"].get(name.replace("change", "baseline"))
+        ratio = f"{r['trials_per_hour'] / base['trials_per_hour']:.2f}x" if base is not None and base is not r else ""
+        print(f"| {name} | {r['commit']} | {r['trained']} | {r['wall_s']:.0f} | {r['trials_per_hour']:.1f} | {ratio} |")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
