@@ -1,10 +1,11 @@
 """Sweep throughput: trials per hour of one mdd-sweep command under two commits, cold and warm caches.
 
 Each commit is checked out into a scratch worktree (outside this repository) and runs the same
-sweep in its own folder, in this order: baseline cold, change cold, baseline warm, change warm.
-"Cold" starts from empty compile caches (inductor's, and the one mdd's CPU kernels are built
-into, as on a fresh machine); "warm" reuses the caches its own cold run left. Both
-commits read one dataset, generated before any timing. With ``--quickstart`` the README's main
+sweep in its own folder, unpruned unless ``--pruning`` (a pruned trial does less work, and which
+trials are pruned depends on each commit's scores), in this order: baseline cold, change cold,
+baseline warm, change warm. "Cold" starts from empty compile caches (inductor's, and the one
+mdd's CPU kernels are built into, as on a fresh machine); "warm" reuses the caches its own cold
+run left. Both commits read one dataset, generated before any timing. With ``--quickstart`` the README's main
 job also runs under each commit, cold. With ``--breakdown`` a probe measures, in one process per
 commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
 a second trainer in the process), an evaluation's first decision (the 1st, 2nd and 9th
@@ -32,9 +33,9 @@ PRESETS = {
     # the quick profile as it is: about 45 minutes per arm on 2 cores
     "full": [],
     # the same sweep, compiling the same graphs, with less steady work per trial: 300 training
-    # steps, 5 DDIM steps per decision, 2 episodes per evaluation (3 evaluations per trial)
-    "short": ["--set", "train.steps=300", "--set", "plan.sampling_steps=5", "--set", "eval.rung_episodes=2",
-              "--episodes", "2"],
+    # steps, 8 candidates and 5 DDIM steps per decision, 2 episodes per evaluation (3 per trial)
+    "short": ["--set", "train.steps=300", "--set", "plan.candidates=8", "--set", "plan.sampling_steps=5",
+              "--set", "eval.rung_episodes=2", "--episodes", "2"],
 }
 QUICKSTART = ["maze2d", "--profile", "quick", "--tasks", "maze2d-umaze", "--trials", "2", "--workers", "2",
               "--rungs", "1"]
@@ -88,6 +89,7 @@ def checkout(rev: str, where: Path) -> tuple[Path, str]:
     commit = sh("git", "rev-parse", "--short", rev, cwd=REPO)
     path = where / f"src-{commit}"
     if not path.exists():
+        sh("git", "worktree", "prune", cwd=REPO)  # entries of scratch folders deleted since
         sh("git", "worktree", "add", "--detach", str(path), commit, cwd=REPO)
     return path, commit
 
@@ -118,7 +120,23 @@ def run_sweep(src: Path, args: list[str], cache: Path, data: Path, home: Path, l
     trained = [t for t in study.trials if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
     return {"wall_s": wall, "trained": len(trained), "trials_per_hour": 3600 * len(trained) / wall,
             "trial_s": sorted(round(t.user_attrs["seconds"], 1) for t in trained),
+            "split_s": split(Path(t.user_attrs["work_dir"]) for t in trained),
             "scores": {t.user_attrs["schedule"]: round(t.value, 2) for t in trained if t.value is not None}}
+
+
+def split(works) -> dict[str, float]:
+    """Where the trials' time went, summed over them: training (its checkpoints' train_seconds,
+    first-step compilation included) and evaluation (every eval-step*.json, first-decision
+    compilation included)."""
+    import torch
+
+    train = evaluate = 0.0
+    for work in works:
+        for ckpt in work.glob("*/seed*/checkpoint.pt"):
+            train += float(torch.load(ckpt, weights_only=True, map_location="cpu").get("train_seconds", 0.0))
+        for ev in work.glob("*/seed*/eval-step*.json"):
+            evaluate += float(json.loads(ev.read_text())["seconds"])
+    return {"train": round(train, 1), "evaluate": round(evaluate, 1)}
 
 
 def probe(src: Path, cache: Path, data: Path, home: Path) -> dict:
@@ -145,10 +163,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--change", default="HEAD", help="the commit with the change")
     p.add_argument("--preset", choices=sorted(PRESETS), default="short", help="the sweep's settings beyond SWEEP")
     p.add_argument("--caches", default="cold,warm", help="which cache states to run the sweep in, in order (none: skip it)")
+    p.add_argument("--pruning", action="store_true",
+                   help="keep the space's pruner (then the commits' trials may do different work)")
     p.add_argument("--quickstart", action="store_true", help="also time the README's main job, cold, under each")
     p.add_argument("--breakdown", action="store_true", help="also probe compile and steady costs under each")
     p.add_argument("--work", type=Path, default=None, help="scratch folder (default: a new temporary one)")
     p.add_argument("--json", type=Path, default=None, help="write every figure here")
+    p.add_argument("--keep-sources", action="store_true", help="keep the commits' worktrees in --work")
     args = p.parse_args(argv)
     caches = [c for c in args.caches.split(",") if c and c != "none"]
     if not set(caches) <= {"cold", "warm"}:
@@ -158,6 +179,11 @@ def main(argv: list[str] | None = None) -> int:
     revs = {label: checkout(rev, work) for label, rev in (("baseline", args.baseline), ("change", args.change))}
     data = work / "data"
     sweep_args = SWEEP + PRESETS[args.preset]
+    if not args.pruning:  # pruned trials do less work, and which are pruned depends on each commit's scores
+        text = (revs["change"][0] / "mdd" / "sweep" / "spaces" / "maze2d.yaml").read_text()
+        space = work / "maze2d-unpruned.yaml"
+        space.write_text(text.replace("pruner: median", "pruner: none"))
+        sweep_args += ["--space", str(space)]
     print(f"machine: {machine()}; sweep: mdd-sweep {' '.join(sweep_args)}", flush=True)
     # the dataset and reference scores once, before any timing, so no arm pays for them
     prep = subprocess.run([sys.executable, "-c", "from mdd.cli import resolve_dataset; from mdd.tasks import get_task; "
@@ -178,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
             r = run_sweep(src, sweep_args, cache, data, home, work / f"{label}-{cache_state}.log")
             results["runs"][name] = r | {"commit": commit}
             print(f"{name:<16} {commit}: {r['trained']} trials in {r['wall_s']:.0f} s = {r['trials_per_hour']:.1f} "
-                  f"trials/hour; trial s {r['trial_s']}", flush=True)
+                  f"trials/hour; trial s {r['trial_s']}; summed over trials {r['split_s']}", flush=True)
     if args.quickstart:
         for label, (src, commit) in revs.items():
             cache = work / f"quickstart-caches-{commit}"
@@ -200,6 +226,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {r['commit']} | {r['trained']} | {r['wall_s']:.0f} | {r['trials_per_hour']:.1f} | {ratio} |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
+    if not args.keep_sources:
+        for src, _ in revs.values():
+            sh("git", "worktree", "remove", "--force", str(src), cwd=REPO)
+    print(f"logs and sweep folders in {work}")
     return 0
 
 

@@ -6,6 +6,8 @@
    (``train``, ``evaluate``), with ``--device``; then every parameter and buffer of the trained
    networks (a Trainer after one step, and the checkpoint's run) and of the evaluating networks
    (the policy ``evaluate`` loads) is asserted to be on that CUDA device.
+   Then three compiled planners in one process, as a sweep worker evaluates: each values its
+   candidates as the eager network does, and the first plan's time of each says whether it recompiled.
 2. ``bench_core.py`` at the paper profile (bf16, compiled) on the same device: a training
    iteration and an MCSS decision at state dims 4 and 60.
 
@@ -66,7 +68,32 @@ def device_checks(spec: str, work: Path) -> list[tuple[str, str, bool]]:
     off = _on(_agent_nets(policy.agent), want)
     rows.append(("evaluating networks on " + str(want), "; ".join(off) or "all", not off))
     rows.append(("checkpoint's train.device", run_cfg.train.device, run_cfg.train.device == spec))
+    rows.append(repeated_evaluations(run))
     return rows
+
+
+def repeated_evaluations(run: Path, n: int = 3) -> tuple[str, str, bool]:
+    """What a sweep worker does: ``n`` compiled planners in one process (CUDA graphs), each valuing
+    its candidate plans as an eager one does (the same noise; values, not the argmax, which a
+    barely trained critic's near-ties could flip); the first decision's time of each (the 2nd on
+    should not compile)."""
+    from mdd.evaluate import load_policy
+
+    firsts, worst = [], 0.0
+    for i in range(n):
+        compiled = load_policy(run, seed=i, overrides={"plan.compile": True})[0]
+        obs = torch.linspace(-1, 1, 4 * compiled.norm.state_mean.numel(), device=compiled.device).view(4, -1)
+        start = time.perf_counter()
+        _, got = compiled.plan(obs)
+        if compiled.device.type == "cuda":
+            torch.cuda.synchronize()
+        firsts.append(time.perf_counter() - start)
+        _, want = load_policy(run, seed=i, overrides={"plan.compile": False})[0].plan(obs)
+        worst = max(worst, float((got - want).abs().max()))
+        compiled.close()
+    ok = worst < 0.05  # bf16 autocast on CUDA, both ways
+    return (f"{n} compiled evaluations in one process", "first plan " + ", ".join(f"{t:.1f}" for t in firsts) +
+            f" s; candidate values within {worst:.1e} of eager", ok)
 
 
 def bench(spec: str, rounds: int, work: Path) -> tuple[str, bool]:

@@ -25,9 +25,9 @@ class MCSSPlanner:
     """A batched policy: observations (n, obs_dim) -> actions (n, act_dim), replanning every call.
 
     The networks run in ``plan.precision`` and, with ``plan.compile``, through torch.compile,
-    with frozen weights where ``plan.freeze`` says (``frozen_graphs``). A batch smaller than the largest one seen so far is padded to it, so
-    the compiled graphs keep one shape for a whole evaluation (no recompiles at the last,
-    partial batch of episodes).
+    with frozen weights where ``plan.freeze`` says (``frozen_graphs``). A batch smaller than the
+    largest one seen so far is padded to it, so the compiled graphs keep one shape for a whole
+    evaluation (no recompiles at the last, partial batch of episodes).
     """
 
     def __init__(self, agent: Agent, normalizer: Normalizer, rebase_dims: tuple[int, ...] = (),

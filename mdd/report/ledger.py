@@ -31,8 +31,8 @@ REQUIRED = ("id", "task", "method", "schedule", "profile", "seed", "steps", "pla
 # hash, so the seeds of one setting share it.
 _UNHASHED = {("train", "seed"), ("train", "threads"), ("train", "device"), ("train", "gpus"),
              ("train", "log_every"), ("train", "checkpoint_every"), ("eval", "episodes"),
-             ("eval", "rung_episodes"), ("plan", "num_envs"), ("plan", "autotune"), ("plan", "gemm"), ("plan", "freeze"),
-             ("plan", "keep_freed_memory"), ("train", "keep_freed_memory")}
+             ("eval", "rung_episodes"), ("plan", "num_envs"), ("plan", "autotune"), ("plan", "gemm"),
+             ("plan", "freeze"), ("plan", "keep_freed_memory"), ("train", "keep_freed_memory")}
 # Keys added to the config after records existed, with the value that computes what the records
 # without them computed: left out of the hash at that value, so an old record and a new one of the
 # same setting hash alike. A key added later must be listed here (or in _UNHASHED); a test checks.

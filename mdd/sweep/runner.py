@@ -17,7 +17,6 @@ cover ask/tell studies).
 from __future__ import annotations
 
 import json
-import math
 import os
 import secrets
 import time
