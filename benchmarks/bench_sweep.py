@@ -5,9 +5,9 @@ sweep in its own folder, unpruned unless ``--pruning`` (a pruned trial does less
 trials are pruned depends on each commit's scores), in this order: baseline cold, change cold,
 baseline warm, change warm. "Cold" starts from empty compile caches (inductor's, and the one
 mdd's CPU kernels are built into, as on a fresh machine); "warm" reuses the caches its own cold
-run left. Both commits read one dataset, generated before any timing. With ``--quickstart`` the README's main
-job also runs under each commit, cold. With ``--breakdown`` a probe measures, in one process per
-commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
+run left. Both commits read one dataset, generated before any timing. With ``--quickstart``
+the README's main job also runs under each commit, cold. With ``--breakdown`` a probe measures,
+in one process per commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
 a second trainer in the process), an evaluation's first decision (the 1st, 2nd and 9th
 evaluation in the process: dynamo's recompile limit is 8) and the steady step and decision.
 
