@@ -396,16 +396,27 @@ def report_main(argv: list[str] | None = None) -> int:
     exp.add_argument("--store", default=None, help="MLflow tracking URI (default: MLFLOW_TRACKING_URI, else the project's)")
     exp.add_argument("--ledger", type=Path, default=Path("reports") / "runs.jsonl",
                      help="ledger file (default: reports/runs.jsonl)")
-    abl = sub.add_parser("ablations", help="train and evaluate the runs Table 2 still lacks")
-    abl.add_argument("--domain", required=True, help=f"the domain whose Table 2 runs to complete: {_domains()}")
+    abl = sub.add_parser("ablations", help="train and evaluate the runs Tables 1 and 2 still lack, seed by seed")
+    abl.add_argument("--domain", required=True, help=f"the domain whose table runs to complete: {_domains()}")
     abl.add_argument("--profile", default="cpu", choices=_profiles(), help="named settings (mdd/config.py)")
+    abl.add_argument("--tasks", default=None, help="comma-separated tasks of the domain (default: all of them)")
+    abl.add_argument("--seeds", type=int, default=1, help="training seeds per run, train.seed 0..N-1 (default 1)")
+    abl.add_argument("--schedule", action="append", default=[],
+                     help="a schedule to run beside DV's, the paper's and the DV-J ablations (repeatable; e.g. "
+                          "Table 1's MDD row where the paper states none)")
+    abl.add_argument("--only", action="append", default=[], metavar="SCHEDULE",
+                     help="run only these of the table's schedules (repeatable; 'bc' for the BC baseline)")
+    abl.add_argument("--bc", action="store_true", help="the BC baseline too (Table 1's BC row)")
     abl.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default: the profile's)")
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
-    abl.add_argument("--out", type=Path, default=Path("runs") / "ablations", help="run folders (default: runs/ablations)")
+    abl.add_argument("--out", type=Path, default=Path("runs") / "ablations",
+                     help="run folders, OUT/TASK/SCHEDULE/seedN (default: runs/ablations); an unfinished one resumes")
     abl.add_argument("--dry-run", action="store_true", help="list what is missing and stop")
     abl.add_argument("--ledger", type=Path, default=None,
                      help="what has been measured: a results ledger (e.g. reports/runs.jsonl) instead of the MLflow store; "
                           "each new evaluation is appended to it")
+    abl.add_argument("--no-mlflow", action="store_true", help="do not track the runs in MLflow")
+    abl.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_device(abl, "where to train and evaluate")
     ret = sub.add_parser("retire", help="mark ledger records as superseded: kept in the ledger, left out of the tables")
     ret.add_argument("ids", nargs="+", help="record ids (the ledger's id field, e.g. RUN@2000)")
@@ -436,14 +447,41 @@ def report_main(argv: list[str] | None = None) -> int:
         from mdd.config import parse_set_args, resolve
         from mdd.evaluate import evaluate
         from mdd.report.build import store_uri
-        from mdd.report.tables import measured_runs, missing_ablations
+        from mdd.report.tables import measured_runs, missing_runs, table_schedules, variant_of
         from mdd.tasks import domain_tasks, get_task
         from mdd.train import train
 
-        domain_tasks(args.domain)  # unknown domain: one line
+        names = [t.name for t in domain_tasks(args.domain)]  # unknown domain: one line
+        tasks = names if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
+        if not tasks or set(tasks) - set(names):
+            raise MddError(f"--tasks {args.tasks!r}: choose among {', '.join(names)}")
+        if args.seeds < 1 or (args.episodes is not None and args.episodes < 1):
+            raise MddError("--seeds and --episodes must be at least 1")
+        schedules = table_schedules(args.domain, tuple(str(get_task(tasks[0]).validate_schedule(s))
+                                                       for s in args.schedule))
+        bc = args.bc or "bc" in args.only
+        if args.only:
+            unknown = set(args.only) - set(schedules) - {"bc"}
+            if unknown:
+                raise MddError(f"--only {', '.join(sorted(unknown))}: not among the table's schedules "
+                               f"({', '.join(schedules)}, bc); add one with --schedule")
+            schedules = [s for s in schedules if s in args.only]
         overrides = parse_set_args(args.set)
         if _device(args.device) is not None:
             overrides["train.device"] = args.device
+
+        def config(run):
+            task = get_task(run.task)
+            cfg = resolve(args.profile, task.overrides_for(args.profile), {**overrides, "train.seed": run.seed})
+            task.check_config(cfg)
+            return cfg
+
+        def wanted(run):
+            cfg = config(run)
+            steps = cfg.bc.steps if run.method == "bc" else cfg.train.steps
+            return (args.profile, steps, variant_of(cfg.to_dict(), args.profile, run.task, run.method),
+                    args.episodes or cfg.eval.episodes)
+
         resolve(args.profile, None, overrides)  # bad profile or override: one line, before any work
         if args.ledger is not None:
             from mdd.report import ledger
@@ -455,27 +493,27 @@ def report_main(argv: list[str] | None = None) -> int:
                 have = measured_runs(store_uri(None))
             except MddError:
                 have = []  # no store yet: everything is missing
-        todo = missing_ablations(have, args.domain, args.profile)
-        for name, schedule in todo:
-            print(f"missing: {name} {schedule} ({args.profile})")
+        todo = missing_runs(have, tasks, schedules, args.seeds, bc, wanted)
+        for run in todo:
+            print(f"missing: {run.name} ({args.profile})")
         if args.dry_run or not todo:
-            print(f"{len(todo)} runs missing" if todo else "Table 2 has every run for this domain and profile")
+            print(f"{len(todo)} runs missing" if todo else "the tables have every run asked for")
             return 0
-        for name, schedule in todo:
-            task = get_task(name)
-            cfg = resolve(args.profile, task.overrides_for(args.profile), overrides)
-            task.check_config(cfg)
-            dataset, source = resolve_dataset(task, None, cfg.data.size or None)
-            run_dir = args.out / name / schedule.replace(",", "_")
-            train(task, task.validate_schedule(schedule), cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),
-                  profile=args.profile, dataset_source=source)
-            res = evaluate(run_dir, args.episodes)
+        for k, run in enumerate(todo, 1):
+            task, cfg = get_task(run.task), config(run)
+            dataset, source = resolve_dataset(task, None, cfg.data.size or None, progress=not args.quiet)
+            run_dir = args.out / run.task / (run.schedule.replace(",", "_") or run.method) / f"seed{run.seed}"
+            schedule = task.validate_schedule(run.schedule or str(task.dv_schedule))
+            train(task, schedule, cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),
+                  profile=args.profile, dataset_source=source, method=run.method, progress=not args.quiet,
+                  track=not args.no_mlflow)
+            res = evaluate(run_dir, args.episodes, progress=not args.quiet, track=not args.no_mlflow)
             if args.ledger is not None:
                 from mdd.report import ledger
 
                 ledger.append(args.ledger, [ledger.record_from_run(run_dir, res)])
-            print(f"{name} {schedule}: normalized {res.normalized_mean:.1f} ± {res.normalized_se:.1f} "
-                  f"({res.episodes} episodes)")
+            print(f"[{k}/{len(todo)}] {run.name}: normalized {res.normalized_mean:.1f} ± {res.normalized_se:.1f} "
+                  f"({res.episodes} episodes, {res.seconds:.0f} s)", flush=True)
         return 0
 
     def export_body(args: argparse.Namespace) -> int:

@@ -15,6 +15,15 @@ def frozen_graphs(cfg) -> bool:
     return cfg.freeze == "on" or (cfg.freeze == "auto" and cfg.autotune)
 
 
+def padded_size(n: int, largest: int) -> int:
+    """The batch ``n`` environments are planned in: the smallest of ``largest``, ``ceil(largest/2)``,
+    ``ceil(largest/4)``, ... that is at least ``n`` (at most twice the work, log2 shapes)."""
+    size = largest
+    while size > 1 and (half := -(-size // 2)) >= n:
+        size = half
+    return size
+
+
 def select_best(plans: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     """plans (n, N, H, D), values (n, N) -> the critic's argmax plan of each environment (n, H, D)."""
     best = values.argmax(dim=1)
@@ -25,9 +34,10 @@ class MCSSPlanner:
     """A batched policy: observations (n, obs_dim) -> actions (n, act_dim), replanning every call.
 
     The networks run in ``plan.precision`` and, with ``plan.compile``, through torch.compile,
-    with frozen weights where ``plan.freeze`` says (``frozen_graphs``). A batch smaller than the
-    largest one seen so far is padded to it, so the compiled graphs keep one shape for a whole
-    evaluation (no recompiles at the last, partial batch of episodes).
+    with frozen weights where ``plan.freeze`` says (``frozen_graphs``). A batch is padded to the
+    smallest of the largest batch seen so far and its halvings (``padded_size``) that holds it:
+    an evaluation that plans only for its unfinished episodes shrinks its work with them, in a
+    handful of compiled shapes (one per halving) instead of one per batch size.
     """
 
     def __init__(self, agent: Agent, normalizer: Normalizer, rebase_dims: tuple[int, ...] = (),
@@ -75,8 +85,9 @@ class MCSSPlanner:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         n = obs.shape[0]
         self.batch = max(self.batch, n)
-        if n < self.batch:
-            obs = torch.cat([obs, obs[:1].expand(self.batch - n, -1)])
+        size = padded_size(n, self.batch)
+        if n < size:
+            obs = torch.cat([obs, obs[:1].expand(size - n, -1)])
         return self.actions_toward(obs, self.first_target(obs))[:n]
 
     @torch.no_grad()

@@ -13,7 +13,9 @@ import mdd
 # training or planning that changes results, so that a table never pools runs of different
 # computations (mdd/report/tables.py groups by it). Runs recorded before it existed carry none.
 #   2: goal paths start outside the goal, as DV segments them (676765b)
-RECIPE = 2
+#   3: Maze2D and AntMaze evaluations plan only for the episodes still running (the planner's
+#      random draws follow the shrinking batch), in batches padded to halvings of the largest
+RECIPE = 3
 
 
 def clean(commit_text: str) -> bool:

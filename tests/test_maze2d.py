@@ -76,3 +76,22 @@ def test_generation_is_reproducible():
     b = task.generate_dataset(300, seed=5, progress=False)
     np.testing.assert_array_equal(a.observations, b.observations)
     np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_evaluation_plans_only_for_episodes_that_have_not_arrived():
+    """An arrived episode's score is fixed: it leaves the policy's batch, and the scores are those of
+    an evaluation that kept planning for it (the expert decides each row on its own)."""
+    task = get_task("maze2d-umaze")
+    expert, sizes = task.expert_policy(), []
+
+    def recording(obs):
+        sizes.append(len(obs))
+        return expert(obs)
+
+    scores = task.run_episodes(recording, episodes=4, seed=7, num_envs=4, progress=False)
+    full = task.run_episodes(expert, episodes=4, seed=7, num_envs=4, progress=False, only_running=False)
+    np.testing.assert_array_equal(scores, full)
+    arrivals = sorted(task.episode_steps - scores)
+    assert sizes[0] == 4 and sizes == sorted(sizes, reverse=True) and len(sizes) == arrivals[-1] + 1
+    for k, t in enumerate(arrivals[:-1]):  # after the k-th arrival, k+1 fewer rows
+        assert sizes[int(t) + 1] <= 3 - k

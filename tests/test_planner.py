@@ -5,7 +5,7 @@ import torch
 from mdd.agent import Agent
 from mdd.data.windows import Normalizer
 from mdd.config import resolve
-from mdd.planner import MCSSPlanner, select_best
+from mdd.planner import MCSSPlanner, padded_size, select_best
 from mdd.schedule import Schedule
 
 
@@ -47,21 +47,30 @@ def test_policy_returns_bounded_actions_for_every_environment():
     assert actions.shape == (5, 2) and np.abs(actions).max() <= 1.0
 
 
-def test_a_smaller_batch_is_padded_to_the_largest_seen_and_answered_in_order():
+def test_padded_sizes_are_the_largest_batch_and_its_halvings():
+    assert [padded_size(n, 50) for n in (50, 26, 25, 14, 13, 8, 7, 5, 4, 3, 2, 1)] == [50, 50, 25, 25, 13, 13, 7,
+                                                                                     7, 4, 4, 2, 1]
+    assert [padded_size(n, 20) for n in (20, 11, 10, 6, 5, 3, 2, 1)] == [20, 20, 10, 10, 5, 3, 2, 1]
+    assert padded_size(1, 1) == 1
+    assert len({padded_size(n, 50) for n in range(1, 51)}) == 7  # compiled shapes for a whole evaluation
+
+
+def test_a_smaller_batch_is_padded_to_its_halving_of_the_largest_and_answered_in_order():
     planner = MCSSPlanner(smoke_agent(), Normalizer(torch.zeros(3), torch.ones(3), -1.0, 0.0))
     planned, answered = [], []
     plan, actions_toward = planner.plan, planner.actions_toward
     planner.plan = lambda obs: (planned.append(obs.clone()), plan(obs))[1]
     planner.actions_toward = lambda obs, target: (answered.append(actions_toward(obs, target)), answered[-1])[1]
     rng = np.random.default_rng(0)
-    planner(rng.normal(size=(4, 3)))
-    last = rng.normal(size=(2, 3)).astype(np.float32)  # the last, partial batch of an evaluation
+    planner(rng.normal(size=(8, 3)))
+    last = rng.normal(size=(3, 3)).astype(np.float32)  # the episodes still running
     actions = planner(last)
-    assert [tuple(o.shape) for o in planned] == [(4, 3), (4, 3)]
+    planner(rng.normal(size=(1, 3)))
+    assert [tuple(o.shape) for o in planned] == [(8, 3), (4, 3), (1, 3)]
     # environment i is row i of the padded batch, and its answer is that row's action
-    torch.testing.assert_close(planned[1][:2], torch.from_numpy(last), atol=0, rtol=0)
-    torch.testing.assert_close(planned[1][2:], torch.from_numpy(last[:1]).expand(2, 3), atol=0, rtol=0)
-    np.testing.assert_array_equal(actions, answered[1][:2].numpy())
+    torch.testing.assert_close(planned[1][:3], torch.from_numpy(last), atol=0, rtol=0)
+    torch.testing.assert_close(planned[1][3:], torch.from_numpy(last[:1]), atol=0, rtol=0)
+    np.testing.assert_array_equal(actions, answered[1][:3].numpy())
 
 
 def _plans(agent, **plan):

@@ -218,11 +218,39 @@ def test_bad_input_is_one_line(tmp_path, monkeypatch, capsys):
     assert "unknown domain 'maze3d'" in one_line_error(capsys, report_main(["ablations", "--domain", "maze3d"]))
 
 
-def test_ablations_dry_run_lists_what_table2_lacks(store, capsys):
-    assert report_main(["ablations", "--domain", "maze2d", "--profile", "cpu", "--dry-run"]) == 0
+def test_ablations_dry_run_lists_what_the_tables_lack(store, capsys, monkeypatch):
+    from mdd import provenance
+
+    base = ["ablations", "--domain", "maze2d", "--profile", "cpu", "--dry-run", "--set", "train.steps=100"]
+    monkeypatch.setattr(provenance, "RECIPE", 2)  # the fixture's runs are of recipe 2
+    assert report_main([*base, "--episodes", "20"]) == 0
     out = capsys.readouterr().out
-    assert "missing: maze2d-umaze 25x31 (cpu)" in out and "missing: maze2d-large 17x31 (cpu)" in out
+    assert "missing: maze2d-umaze 25x31 seed 0 (cpu)" in out and "missing: maze2d-large 17x31 seed 0 (cpu)" in out
     assert "missing: maze2d-umaze 17x31" not in out and "missing: maze2d-umaze 15x31" not in out
+    assert "missing: maze2d-umaze bc" not in out  # BC only when asked for
+    # another seed, more episodes than measured, or another budget: missing
+    assert report_main([*base, "--episodes", "20", "--seeds", "2", "--bc"]) == 0
+    out = capsys.readouterr().out
+    assert "missing: maze2d-umaze 15x31 seed 1 (cpu)" in out and "missing: maze2d-umaze 15x31 seed 0" not in out
+    assert "missing: maze2d-umaze bc seed 0 (cpu)" in out  # the fixture's BC ran 2000 steps, not the profile's
+    assert report_main([*base, "--episodes", "30", "--only", "15x31"]) == 0
+    out = capsys.readouterr().out
+    assert "missing: maze2d-umaze 15x31 seed 0 (cpu)" in out and "17x31" not in out and "25x31" not in out
+    assert report_main([*base, "--episodes", "20", "--set", "planner.time_embedding=offset"]) == 0
+    assert "missing: maze2d-umaze 15x31 seed 0 (cpu)" in capsys.readouterr().out  # another variant
+    monkeypatch.setattr(provenance, "RECIPE", 3)  # today's code: every run of recipe 2 is run again
+    assert report_main([*base, "--episodes", "20"]) == 0
+    assert "missing: maze2d-umaze 15x31 seed 0 (cpu)" in capsys.readouterr().out
+
+
+def test_ablations_refuses_bad_requests_in_one_line(capsys):
+    from test_cli import one_line_error
+
+    base = ["ablations", "--domain", "maze2d", "--dry-run"]
+    assert "--tasks 'kitchen-mixed'" in one_line_error(capsys, report_main([*base, "--tasks", "kitchen-mixed"]))
+    assert "not among the table's schedules" in one_line_error(capsys, report_main([*base, "--only", "9x31"]))
+    assert "at least 1" in one_line_error(capsys, report_main([*base, "--seeds", "0"]))
+    assert "9x99" in one_line_error(capsys, report_main([*base, "--schedule", "9x99"]))
 
 
 def test_artifacts_live_beside_the_local_store(store, tmp_path):
@@ -241,9 +269,11 @@ def test_ablations_runs_what_is_missing_then_nothing(tmp_path, monkeypatch, caps
     assert report_main(args) == 0
     out = capsys.readouterr().out
     for schedule in ("5x31", "6x31", "4x31", "4x10,6x21"):
-        assert f"kitchen-partial {schedule}: normalized" in out and f"kitchen-mixed {schedule}: normalized" in out
+        for task in ("kitchen-partial", "kitchen-mixed"):
+            assert f"{task} {schedule} seed 0: normalized" in out
+    assert (tmp_path / "runs" / "kitchen-mixed" / "4x10_6x21" / "seed0" / "checkpoint.pt").exists()
     assert report_main(args) == 0
-    assert "Table 2 has every run" in capsys.readouterr().out
+    assert "the tables have every run asked for" in capsys.readouterr().out
     t2 = tables.build_table2(tables.measured_runs(f"sqlite:///{tmp_path / 'abl.db'}"))["kitchen"]
     assert _row(t2, "DV-5", note_has="smoke").cells["kitchen avg"] is not None
 
@@ -312,15 +342,16 @@ def test_a_later_change_to_a_profile_never_regroups_the_ledger(tmp_path, monkeyp
     new = ledger._record(run_id="r", task="maze2d-umaze", method="mdd", schedule="15x31", profile="cpu", config=cfg,
                          steps=10, dataset="d.hdf5", generator="mdd.tasks.maze2d", generator_version="1",
                          dataset_steps=10, commit="c", normalized=[1.0], eval_seed=0, train_seconds=1.0,
-                         eval_seconds=1.0, machine="m", recipe=2)
-    assert new["variant"] == ""  # the profile as it is now
+                         eval_seconds=1.0, machine="m", recipe=2, eval_recipe=3)
+    assert new["variant"] == "" and new["eval_recipe"] == 3  # the profile as it is now
     plain = next(r for r in records if r["method"] == "mdd" and r["profile"] == "cpu" and r["variant"] == "")
     legacy = {k: v for k, v in plain.items() if k != "variant"}  # a record from before the field regroups
     assert "plan.candidates=16" in tables.variant(legacy)
 
 
-def _record(run, mean, recipe=2, commit="0123456789ab", dataset="maze2d-umaze.hdf5", version="1", schedule="15x31"):
-    return {"id": f"{run}@100", "task": "maze2d-umaze", "method": "mdd", "schedule": schedule, "profile": "cpu",
+def _record(run, mean, recipe=2, commit="0123456789ab", dataset="maze2d-umaze.hdf5", version="1", schedule="15x31",
+            **more):
+    return {**more, "id": f"{run}@100", "task": "maze2d-umaze", "method": "mdd", "schedule": schedule, "profile": "cpu",
             "seed": 0, "steps": 100, "planned_steps": 100, "normalized": [mean, mean + 2.0], "recipe": recipe,
             "commit": commit, "dataset": dataset, "data_generator": "mdd.tasks.maze2d",
             "data_generator_version": version}
@@ -334,14 +365,18 @@ def test_a_cell_never_pools_recipes_or_datasets_and_flags_unclean_commits():
         _record("c", 90.0, recipe=None),  # recorded before recipes: its own row
         _record("d", 10.0, dataset="maze2d-umaze-20000-s0.hdf5"),  # other data: left out of the cell, said so
         _record("e", 70.0, recipe=None, commit="0123456789ab+dirty"),
+        _record("f", 20.0, eval_recipe=3),  # trained at recipe 2, evaluated by recipe 3's code: its own row
+        _record("g", 30.0, eval_recipe=2),  # evaluated by its own recipe: pooled with a and b
     ])
     t1 = tables.build_table1(ms)
     dv = [r for r in t1.rows if r.method == "DV" and r.source == "measured"]
-    assert len(dv) == 2
+    assert len(dv) == 3
+    mixed = next(r for r in dv if r.note.endswith("recipe 2, evaluated at 3"))
+    assert mixed.cells["maze2d-umaze"].mean == 21.0
     new = next(r for r in dv if r.note.endswith("recipe 2"))
     old = next(r for r in dv if r.note.endswith("recipe not recorded"))
     cell = new.cells["maze2d-umaze"]
-    assert cell.seeds == 2 and cell.mean == 56.0 and cell.left_out == 1 and cell.unclean == 0
+    assert cell.seeds == 3 and cell.mean == pytest.approx(47.6667, abs=1e-3) and cell.left_out == 1 and cell.unclean == 0
     assert "1 on other data left out" in cell.text()
     old_cell = old.cells["maze2d-umaze"]
     assert old_cell.seeds == 2 and old_cell.unclean == 1 and "1 not from a clean commit" in old_cell.text()
@@ -377,12 +412,16 @@ def test_tables_from_a_store_never_overwrite_the_committed_reports_by_default(st
     assert "under runs/report/" in capsys.readouterr().out
 
 
-def test_ablations_read_what_is_measured_from_a_ledger(tmp_path, capsys):
+def test_ablations_read_what_is_measured_from_a_ledger(tmp_path, capsys, monkeypatch):
+    from mdd import provenance
+
+    monkeypatch.setattr(provenance, "RECIPE", 2)
     book = tmp_path / "runs.jsonl"
     book.write_text(json.dumps(_record("a", 50.0, schedule="17x31")) + "\n")
-    assert report_main(["ablations", "--domain", "maze2d", "--ledger", str(book), "--dry-run"]) == 0
+    assert report_main(["ablations", "--domain", "maze2d", "--ledger", str(book), "--dry-run",
+                        "--set", "train.steps=100", "--episodes", "2"]) == 0
     out = capsys.readouterr().out
-    assert "missing: maze2d-umaze 25x31 (cpu)" in out and "missing: maze2d-umaze 17x31" not in out
+    assert "missing: maze2d-umaze 25x31 seed 0 (cpu)" in out and "missing: maze2d-umaze 17x31" not in out
 
 
 def test_retired_records_stay_in_the_ledger_and_leave_the_tables(tmp_path, capsys):

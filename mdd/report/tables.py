@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -183,9 +184,18 @@ class Measurement:
         return cls(rec["id"], rec["task"], rec.get("schedule", ""), rec["profile"],
                    _data_label(rec.get("data_generator", "user")), int(rec["steps"]), mean, se, n,
                    rec["method"], int(rec["seed"]), int(rec["planned_steps"]), scores, rec.get("train_seconds"),
-                   variant(rec), "" if rec.get("recipe") is None else str(rec["recipe"]),
+                   variant(rec), recipe_of(rec),
                    f"{rec.get('dataset') or 'unnamed'} gen {rec.get('data_generator_version') or '?'}",
                    provenance.clean(rec.get("commit", "")))
+
+
+def recipe_of(rec: dict) -> str:
+    """The computation version a record's score belongs to: its training's recipe, and its
+    evaluation's where that differs ("2, evaluated at 3"); "" when not recorded."""
+    train, evaluated = rec.get("recipe"), rec.get("eval_recipe")
+    if train is None:
+        return ""
+    return str(train) if evaluated in (None, train) else f"{train}, evaluated at {evaluated}"
 
 
 # What a variant ignores: how a run was executed and logged, its length (a group's own key),
@@ -438,15 +448,47 @@ def build_table2(ms: list[Measurement]) -> dict[str, Table]:
     return tables
 
 
-def missing_ablations(ms: list[Measurement], domain: str, profile: str) -> list[tuple[str, str]]:
-    """(task, schedule) pairs Table 2 still lacks for one domain and profile."""
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run a table still lacks: a task, a method and its schedule ("" for BC), a training seed."""
+    task: str
+    method: str
+    schedule: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.task} {self.schedule or self.method} seed {self.seed}"
+
+
+def table_schedules(domain: str, extra: tuple[str, ...] = ()) -> list[str]:
+    """The schedules Tables 1 and 2 compare on a domain: DV's, the paper's, ``extra`` (e.g. the MDD
+    row's where the paper gives none), then the DV-J ablations."""
     if domain not in ABLATIONS:
         raise MddError(f"Table 2 has no ablations for {domain!r}: choose one of {', '.join(ABLATIONS)}")
-    tasks = domain_tasks(domain)
     dv, paper, horizon = _task_info(domain)
-    wanted = [str(Schedule.uniform(j, horizon)) for j in ABLATIONS[domain]] + [dv] + ([paper] if paper else [])
-    have = {(m.task, m.schedule) for m in ms if m.profile == profile}
-    return [(t.name, s) for s in wanted for t in tasks if (t.name, s) not in have]
+    wanted = [dv, *([paper] if paper else []), *extra, *(str(Schedule.uniform(j, horizon)) for j in ABLATIONS[domain])]
+    return list(dict.fromkeys(wanted))
+
+
+def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], seeds: int, bc: bool,
+                 wanted: Callable[[PlannedRun], tuple[str, int, str, int]]) -> list[PlannedRun]:
+    """The runs of ``schedules`` (and BC) x ``tasks`` x training seeds 0..seeds-1 that no measurement
+    matches. ``wanted(run)`` is what a match must have: (profile, training steps, variant, episodes at
+    least); a match is also of today's recipe, trained and evaluated, on generated data."""
+    recipe = str(provenance.RECIPE)
+    have = {(m.task, m.method, m.schedule, m.seed, m.profile, m.steps, m.variant): m.episodes
+            for m in ms if m.recipe == recipe and m.data == "generated"}
+    methods = [("mdd", s) for s in schedules] + ([("bc", "")] if bc else [])
+    out = []
+    for method, schedule in methods:
+        for task in tasks:
+            for seed in range(seeds):
+                run = PlannedRun(task, method, schedule, seed)
+                profile, steps, variant, episodes = wanted(run)
+                if have.get((task, method, schedule, seed, profile, steps, variant), -1) < episodes:
+                    out.append(run)
+    return out
 
 
 # -- rendering -------------------------------------------------------------------------------

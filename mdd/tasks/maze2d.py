@@ -105,7 +105,10 @@ class Maze2DTask(Task):
 
     # -- evaluation -----------------------------------------------------------------------
     def run_episodes(self, policy: Policy, episodes: int, seed: int = 0, num_envs: int = 1,
-                     progress: bool = True) -> np.ndarray:
+                     progress: bool = True, only_running: bool = True) -> np.ndarray:
+        """Raw scores. An episode's score is fixed at its first arrival, so from then on neither
+        its policy nor its environment runs (``only_running``; off for the reference policies,
+        whose random draws would otherwise shift with the batch)."""
         grid = self.grid
         goal_xy = grid.cell_to_xy(self.goal_cell)
         scores = np.zeros(episodes)
@@ -114,8 +117,10 @@ class Maze2DTask(Task):
                             for env, i in zip(envs, ids)])
             arrival = np.full(len(ids), -1)
             for t in range(self.episode_steps):
-                actions = np.asarray(policy(obs), dtype=np.float64)
-                obs = np.stack([env.step(a)[0]["observation"] for env, a in zip(envs, actions)])
+                running = np.flatnonzero(arrival < 0) if only_running else np.arange(len(ids))
+                actions = np.asarray(policy(obs[running]), dtype=np.float64)
+                for k, a in zip(running, actions):
+                    obs[k] = envs[k].step(a)[0]["observation"]
                 reached = np.linalg.norm(obs[:, :2] - goal_xy, axis=1) <= GOAL_RADIUS
                 arrival[(arrival < 0) & reached] = t
                 bar.update(len(ids))
@@ -143,8 +148,10 @@ class Maze2DTask(Task):
             return rng.uniform(-1.0, 1.0, (len(obs), self.act_dim))
 
         base = REFERENCE_SEED  # other starts than the evaluations' (and than the data's)
-        expert = self.run_episodes(self.expert_policy(), episodes, seed=base, num_envs=episodes, progress=False)
-        rand = self.run_episodes(random_policy, episodes, seed=base, num_envs=episodes, progress=False)
+        expert = self.run_episodes(self.expert_policy(), episodes, seed=base, num_envs=episodes, progress=False,
+                                   only_running=False)
+        rand = self.run_episodes(random_policy, episodes, seed=base, num_envs=episodes, progress=False,
+                                 only_running=False)
         return ReferenceScores(random=float(rand.mean()), expert=float(expert.mean()), episodes=episodes)
 
 

@@ -187,11 +187,11 @@ class AntMazeTask(Task):
             obs = np.stack([observation(env) for env in envs])
             reached = np.zeros(len(ids), bool)
             for _ in range(self.episode_steps):
-                actions = np.asarray(policy(obs), dtype=np.float64)
-                for k, env in enumerate(envs):
-                    if not reached[k]:
-                        env.step(actions[k])
-                        obs[k] = observation(env)
+                running = np.flatnonzero(~reached)  # a success is final: only the rest are planned for
+                actions = np.asarray(policy(obs[running]), dtype=np.float64)
+                for k, a in zip(running, actions):
+                    envs[k].step(a)
+                    obs[k] = observation(envs[k])
                 reached |= np.linalg.norm(obs[:, :2] - goal_xy, axis=1) <= GOAL_RADIUS
                 bar.update(len(ids))
                 if reached.all():
