@@ -477,8 +477,11 @@ def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], 
     matches. ``wanted(run)`` is what a match must have: (profile, training steps, variant, episodes at
     least); a match is also of today's recipe, trained and evaluated, on generated data."""
     recipe = str(provenance.RECIPE)
-    have = {(m.task, m.method, m.schedule, m.seed, m.profile, m.steps, m.variant): m.episodes
-            for m in ms if m.recipe == recipe and m.data == "generated"}
+    have: dict[tuple, int] = {}
+    for m in ms:
+        if m.recipe == recipe and m.data == "generated":
+            key = (m.task, m.method, m.schedule, m.seed, m.profile, m.steps, m.variant)
+            have[key] = max(have.get(key, 0), m.episodes)
     methods = [("mdd", s) for s in schedules] + ([("bc", "")] if bc else [])
     out = []
     for method, schedule in methods:
