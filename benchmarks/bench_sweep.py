@@ -1,8 +1,10 @@
 """Sweep throughput: trials per hour of one mdd-sweep command under two commits, cold and warm caches.
 
 Each commit is checked out into a scratch worktree (outside this repository) and runs the same
-sweep in its own folder, unpruned unless ``--pruning`` (a pruned trial does less work, and which
-trials are pruned depends on each commit's scores), in this order: baseline cold, change cold,
+sweep in its own folder, unpruned and with the random sampler unless ``--pruning`` (a pruned trial
+does less work, and which trials are pruned, or which schedules TPE proposes next, depends on each
+commit's scores; a commit whose Ray reporter ignored the space's pruner, as every one before the
+fix did, is patched in its scratch worktree to honour it), in this order: baseline cold, change cold,
 baseline warm, change warm. "Cold" starts from empty compile caches (inductor's, and the one
 mdd's CPU kernels are built into, as on a fresh machine); "warm" reuses the caches its own cold
 run left. Both commits read one dataset, generated before any timing. With ``--quickstart``
@@ -94,6 +96,20 @@ def checkout(rev: str, where: Path) -> tuple[Path, str]:
     return path, commit
 
 
+REPORTER_BUG = "optuna.load_study(study_name=study_name, storage=storage_url)"
+
+
+def honour_no_pruner(src: Path) -> bool:
+    """Before the fix the Ray reporter loaded the study without its pruner, so optuna's median
+    pruner pruned trials of a ``pruner: none`` space. Patch that worktree; True if it was patched."""
+    runner = src / "mdd" / "sweep" / "runner.py"
+    text = runner.read_text()
+    if REPORTER_BUG not in text:
+        return False
+    runner.write_text(text.replace(REPORTER_BUG, REPORTER_BUG[:-1] + ", pruner=optuna.pruners.NopPruner())"))
+    return True
+
+
 def env_for(src: Path, cache: Path, data: Path, home: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(src), "TORCHINDUCTOR_CACHE_DIR": str(cache / "inductor"),
             "TORCH_EXTENSIONS_DIR": str(cache / "extensions"), "MDD_DATA_DIR": str(data),
@@ -118,7 +134,9 @@ def run_sweep(src: Path, args: list[str], cache: Path, data: Path, home: Path, l
     meta = json.loads((out / "sweep.json").read_text())
     study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
     trained = [t for t in study.trials if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
-    return {"wall_s": wall, "trained": len(trained), "trials_per_hour": 3600 * len(trained) / wall,
+    return {"schedules": sorted(t.user_attrs["schedule"] for t in trained),
+            "pruned": sorted(t.user_attrs["schedule"] for t in trained if t.state == optuna.trial.TrialState.PRUNED),
+            "wall_s": wall, "trained": len(trained), "trials_per_hour": 3600 * len(trained) / wall,
             "trial_s": sorted(round(t.user_attrs["seconds"], 1) for t in trained),
             "split_s": split(Path(t.user_attrs["work_dir"]) for t in trained),
             "scores": {t.user_attrs["schedule"]: round(t.value, 2) for t in trained if t.value is not None}}
@@ -182,8 +200,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.pruning:  # pruned trials do less work, and which are pruned depends on each commit's scores
         text = (revs["change"][0] / "mdd" / "sweep" / "spaces" / "maze2d.yaml").read_text()
         space = work / "maze2d-unpruned.yaml"
-        space.write_text(text.replace("pruner: median", "pruner: none"))
+        space.write_text(text.replace("pruner: median", "pruner: none").replace("sampler: tpe", "sampler: random"))
         sweep_args += ["--space", str(space)]
+        patched = [label for label, (src, _) in revs.items() if honour_no_pruner(src)]
+        if patched:
+            print(f"patched so that `pruner: none` holds on Ray: {', '.join(patched)}", flush=True)
     print(f"machine: {machine()}; sweep: mdd-sweep {' '.join(sweep_args)}", flush=True)
     # the dataset and reference scores once, before any timing, so no arm pays for them
     prep = subprocess.run([sys.executable, "-c", "from mdd.cli import resolve_dataset; from mdd.tasks import get_task; "
@@ -193,7 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     if prep.returncode:
         raise SystemExit(f"dataset preparation failed: {prep.stderr[-1000:]}")
     results: dict = {"machine": machine(), "sweep": sweep_args, "commits": {k: v[1] for k, v in revs.items()},
-                     "date": time.strftime("%Y-%m-%d"), "runs": {}}
+                     "date": time.strftime("%Y-%m-%d"), "runs": {},
+                     "patched_reporter": [] if args.pruning else patched}
     for cache_state in caches:
         for label, (src, commit) in revs.items():
             cache = work / f"caches-{commit}"
@@ -217,6 +239,11 @@ def main(argv: list[str] | None = None) -> int:
         for label, (src, commit) in revs.items():
             results[f"breakdown {label}"] = b = probe(src, work / f"caches-{commit}", data, work / f"probe-{label}")
             print(f"breakdown {label:<8} {commit}: " + "; ".join(f"{k} {v:.2f}" for k, v in b.items()), flush=True)
+    for name, r in results["runs"].items():
+        base = results["runs"].get(name.replace("change", "baseline"))
+        if not args.pruning and base is not None and base is not r and (
+                base["schedules"], base["pruned"]) != (r["schedules"], r["pruned"]):
+            print(f"WARNING: {name} trained other schedules than its baseline: not the same work", flush=True)
     print()
     print("| run | commit | trials | wall s | trials/hour | vs baseline |")
     print("|---|---|---|---|---|---|")

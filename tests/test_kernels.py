@@ -273,3 +273,33 @@ def test_a_stale_build_lock_of_a_killed_builder_is_removed_and_a_fresh_one_kept(
     os.utime(lock, (old, old))
     kernels._clear_stale_build_lock()
     assert not lock.exists()
+
+
+def test_a_fresh_lock_of_a_killed_builder_is_removed_once_the_builder_lock_is_held(tmp_path, monkeypatch):
+    """A builder killed seconds ago leaves torch's lock file young; every live mdd builder holds the
+    flock, so holding it proves the lock file orphaned (torch would wait on it forever)."""
+    import subprocess
+    import sys
+
+    from mdd import kernels
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    directory = kernels._build_directory()
+    done = tmp_path / "holder-done"
+    lock = directory / "lock"
+    lock.touch()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX); "
+        "print('held', flush=True); time.sleep(1.5); open(sys.argv[2], 'w').close()"),
+        str(directory / "mdd-build.flock"), str(done)],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with kernels._builder_lock(directory) as exclusive:
+        assert done.exists()  # waited for the live builder to let go
+        assert exclusive
+        kernels._clear_stale_build_lock(directory, any_age=exclusive)
+    assert not lock.exists()
+    holder.wait()
+    lock.touch()
+    kernels._clear_stale_build_lock(directory)  # without the builder lock a young lock is kept
+    assert lock.exists()

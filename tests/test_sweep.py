@@ -281,3 +281,21 @@ def test_the_expected_remaining_time_comes_from_the_measured_trials():
     assert "about 4 min left" in expected_remaining(study, 6, 2, running=[190.0])  # and 10 + 200 s on the other
     assert "about 7 min left" in expected_remaining(study, 7, 2, running=[190.0])  # and 200 + 200 s on the first
     assert "about 70 s left" in expected_remaining(optuna_study_of([70.0]), 3, 2, running=[65.0])
+
+
+@pytest.mark.parametrize("pruner,pruned", [(optuna.pruners.NopPruner(), False),
+                                            (optuna.pruners.MedianPruner(n_startup_trials=2), True)])
+def test_the_ray_reporter_prunes_by_the_spaces_pruner(tmp_path, pruner, pruned):
+    """The reporter actor loads the study from its storage, and optuna gives a loaded study the
+    median pruner unless told otherwise: a space with `pruner: none` must never be pruned."""
+    from mdd.sweep.runner import _StorageReporter
+
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(study_name="s", storage=storage, direction="maximize", pruner=pruner)
+    for good in (50.0, 60.0, 70.0):
+        trial = study.ask()
+        trial.report(good, 0)
+        study.tell(trial, good)
+    bad = study.ask()
+    reporter = _StorageReporter(storage, "s", pruner)
+    assert reporter.report(bad.number, -10.0, 0) is pruned

@@ -23,6 +23,7 @@ inductor's own code, with one warning; ``MDD_NO_KERNELS=1`` turns the kernels of
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
@@ -80,23 +81,51 @@ def loaded() -> bool:
 STALE_BUILD_LOCK_S = 600  # a build takes about 25 s; a lock this old was left by a killed builder
 
 
-def _clear_stale_build_lock() -> None:
-    """torch.utils.cpp_extension waits, forever, for the lock file of a build whose process was
-    killed (a sweep worker SIGKILLed mid-build leaves one): every later process then hangs at its
-    first compiled call. A lock far older than any build is removed, with a warning."""
-    import time
-
+def _build_directory() -> Path | None:
     try:  # where load() builds; a torch without this helper only loses the cleanup
         from torch.utils.cpp_extension import _get_build_directory
 
-        lock = Path(_get_build_directory("mdd_kernels", verbose=False)) / "lock"
+        return Path(_get_build_directory("mdd_kernels", verbose=False))
     except Exception:
+        return None
+
+
+@contextlib.contextmanager
+def _builder_lock(directory: Path | None):
+    """mdd's processes build one at a time under an flock, which the OS drops when its holder dies.
+    Yields True when held: any lock file of torch's found then was left by a killed builder."""
+    try:
+        import fcntl
+    except ImportError:  # no flock here: only the age rule below applies
+        yield False
         return
+    if directory is None:
+        yield False
+        return
+    with open(directory / "mdd-build.flock", "a+") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield True
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _clear_stale_build_lock(directory: Path | None = None, *, any_age: bool = False) -> None:
+    """torch.utils.cpp_extension waits, forever, for the lock file of a build whose process was
+    killed (a sweep worker SIGKILLed mid-build leaves one): every later process then hangs at its
+    first compiled call. Such a lock is removed, with a warning: at any age while this process holds
+    the builder lock, otherwise only once it is far older than any build."""
+    import time
+
+    directory = directory or _build_directory()
+    if directory is None:
+        return
+    lock = directory / "lock"
     try:
         age = time.time() - lock.stat().st_mtime
     except OSError:
         return
-    if age > STALE_BUILD_LOCK_S:
+    if any_age or age > STALE_BUILD_LOCK_S:
         log.warning("removing a stale kernel build lock %s (%.0f s old; its builder died)", lock, age)
         lock.unlink(missing_ok=True)
 
@@ -105,9 +134,11 @@ def _build() -> None:
     from torch.utils.cpp_extension import load
 
     if not hasattr(torch.ops.mdd, "attention"):
-        _clear_stale_build_lock()
-        load(name="mdd_kernels", sources=[str(p) for p in _SOURCES], extra_cflags=["-O3", "-fopenmp"],
-             extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
+        directory = _build_directory()
+        with _builder_lock(directory) as exclusive:
+            _clear_stale_build_lock(directory, any_age=exclusive)
+            load(name="mdd_kernels", sources=[str(p) for p in _SOURCES], extra_cflags=["-O3", "-fopenmp"],
+                 extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
     _register_python_side()
 
 

@@ -259,7 +259,7 @@ class RayExecutor:
     """
 
     def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, cpus: int, gpus: float,
-                 workers: int, echo: Callable[[str], None] = print):
+                 workers: int, pruner: optuna.pruners.BasePruner, echo: Callable[[str], None] = print):
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         ray = self.ray = cluster.ray
@@ -267,7 +267,7 @@ class RayExecutor:
         node = ray.get_runtime_context().get_node_id()
         # The reporter talks to the study's storage, which lives beside the driver.
         self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
-            scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name)
+            scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name, pruner)
         worker = ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=-1, max_task_retries=0)(TrialWorker)
         self.idle = [worker.remote() for _ in range(workers)]
         self.refs: dict[Any, tuple[TrialSpec, Any, int]] = {}  # in flight: ref -> (spec, its worker, losses so far)
@@ -334,9 +334,10 @@ class TrialWorker:
 class _StorageReporter:
     """Ray actor: reports intermediate values to the study and answers should_prune."""
 
-    def __init__(self, storage_url: str, study_name: str):
+    def __init__(self, storage_url: str, study_name: str, pruner: optuna.pruners.BasePruner):
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        self.study = optuna.load_study(study_name=study_name, storage=storage_url)
+        # A loaded study does not keep its pruner (optuna would give it the median pruner).
+        self.study = optuna.load_study(study_name=study_name, storage=storage_url, pruner=pruner)
         self.ids: dict[int, int] = {}
 
     def report(self, number: int, value: float, step: int) -> bool:
@@ -344,7 +345,7 @@ class _StorageReporter:
             self.ids[number] = next(t._trial_id for t in self.study.get_trials(deepcopy=False) if t.number == number)
         trial = optuna.trial.Trial(self.study, self.ids[number])
         trial.report(value, step)
-        return trial.should_prune()
+        return bool(trial.should_prune())
 
 
 class _ActorReporter:
@@ -483,7 +484,8 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         meta["mlflow_run_id"] = parent.run_id
         _write_meta(opts.out, meta)
         reporter = LocalReporter(study)
-        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], cpus, gpus, opts.workers, echo)
+        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], cpus, gpus, opts.workers,
+                                          _pruner(space), echo)
                               if cluster is not None
                               else InProcessExecutor(reporter))
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
