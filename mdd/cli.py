@@ -400,7 +400,10 @@ def report_main(argv: list[str] | None = None) -> int:
     abl.add_argument("--domain", required=True, help=f"the domain whose table runs to complete: {_domains()}")
     abl.add_argument("--profile", default="cpu", choices=_profiles(), help="named settings (mdd/config.py)")
     abl.add_argument("--tasks", default=None, help="comma-separated tasks of the domain (default: all of them)")
-    abl.add_argument("--seeds", type=int, default=1, help="training seeds per run, train.seed 0..N-1 (default 1)")
+    abl.add_argument("--seeds", type=int, default=1,
+                     help="training seeds per run, train.seed FIRST..FIRST+N-1 (default 1)")
+    abl.add_argument("--first-seed", type=int, default=0, metavar="FIRST",
+                     help="the first training seed (default 0; e.g. 1 for seeds a sweep's trials, seed 0, never used)")
     abl.add_argument("--schedule", action="append", default=[],
                      help="a schedule to run beside DV's, the paper's and the DV-J ablations (repeatable; e.g. "
                           "Table 1's MDD row where the paper states none)")
@@ -457,6 +460,8 @@ def report_main(argv: list[str] | None = None) -> int:
             raise MddError(f"--tasks {args.tasks!r}: choose among {', '.join(names)}")
         if args.seeds < 1 or (args.episodes is not None and args.episodes < 1):
             raise MddError("--seeds and --episodes must be at least 1")
+        if args.first_seed < 0:
+            raise MddError(f"--first-seed {args.first_seed}: a training seed is 0 or more")
         schedules = table_schedules(args.domain, tuple(str(get_task(tasks[0]).validate_schedule(s))
                                                        for s in args.schedule))
         bc = args.bc or "bc" in args.only
@@ -493,7 +498,8 @@ def report_main(argv: list[str] | None = None) -> int:
                 have = measured_runs(store_uri(None))
             except MddError:
                 have = []  # no store yet: everything is missing
-        todo = missing_runs(have, tasks, schedules, args.seeds, bc, wanted)
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        todo = missing_runs(have, tasks, schedules, seeds, bc, wanted)
         for run in todo:
             print(f"missing: {run.name} ({args.profile})")
         if args.dry_run or not todo:

@@ -233,6 +233,11 @@ def test_ablations_dry_run_lists_what_the_tables_lack(store, capsys, monkeypatch
     out = capsys.readouterr().out
     assert "missing: maze2d-umaze 15x31 seed 1 (cpu)" in out and "missing: maze2d-umaze 15x31 seed 0" not in out
     assert "missing: maze2d-umaze bc seed 0 (cpu)" in out  # the fixture's BC ran 2000 steps, not the profile's
+    # seeds 1 and 2 only (fresh seeds beside a sweep's seed 0): seed 0's measured run is not asked for
+    assert report_main([*base, "--episodes", "20", "--seeds", "2", "--first-seed", "1", "--only", "15x31"]) == 0
+    out = capsys.readouterr().out
+    assert "missing: maze2d-umaze 15x31 seed 1 (cpu)" in out and "missing: maze2d-umaze 15x31 seed 2 (cpu)" in out
+    assert "seed 0" not in out and "seed 3" not in out
     assert report_main([*base, "--episodes", "30", "--only", "15x31"]) == 0
     out = capsys.readouterr().out
     assert "missing: maze2d-umaze 15x31 seed 0 (cpu)" in out and "17x31" not in out and "25x31" not in out
@@ -250,6 +255,7 @@ def test_ablations_refuses_bad_requests_in_one_line(capsys):
     assert "--tasks 'kitchen-mixed'" in one_line_error(capsys, report_main([*base, "--tasks", "kitchen-mixed"]))
     assert "not among the table's schedules" in one_line_error(capsys, report_main([*base, "--only", "9x31"]))
     assert "at least 1" in one_line_error(capsys, report_main([*base, "--seeds", "0"]))
+    assert "--first-seed -1" in one_line_error(capsys, report_main([*base, "--first-seed", "-1"]))
     assert "9x99" in one_line_error(capsys, report_main([*base, "--schedule", "9x99"]))
 
 

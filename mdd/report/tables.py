@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -471,9 +471,9 @@ def table_schedules(domain: str, extra: tuple[str, ...] = ()) -> list[str]:
     return list(dict.fromkeys(wanted))
 
 
-def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], seeds: int, bc: bool,
+def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], seeds: Iterable[int], bc: bool,
                  wanted: Callable[[PlannedRun], tuple[str, int, str, int]]) -> list[PlannedRun]:
-    """The runs of ``schedules`` (and BC) x ``tasks`` x training seeds 0..seeds-1 that no measurement
+    """The runs of ``schedules`` (and BC) x ``tasks`` x training ``seeds`` that no measurement
     matches. ``wanted(run)`` is what a match must have: (profile, training steps, variant, episodes at
     least); a match is also of today's recipe, trained and evaluated, on generated data."""
     recipe = str(provenance.RECIPE)
@@ -486,7 +486,7 @@ def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], 
     out = []
     for method, schedule in methods:
         for task in tasks:
-            for seed in range(seeds):
+            for seed in seeds:
                 run = PlannedRun(task, method, schedule, seed)
                 profile, steps, variant, episodes = wanted(run)
                 if have.get((task, method, schedule, seed, profile, steps, variant), -1) < episodes:
