@@ -299,28 +299,3 @@ def test_the_ray_reporter_prunes_by_the_spaces_pruner(tmp_path, pruner, pruned):
     bad = study.ask()
     reporter = _StorageReporter(storage, "s", pruner)
     assert reporter.report(bad.number, -10.0, 0) is pruned
-
-
-def test_a_local_cpu_sweep_starts_the_kernel_build_before_its_workers(monkeypatch):
-    from types import SimpleNamespace
-
-    from mdd import kernels
-    from mdd.config import resolve
-    from mdd.sweep.runner import _prebuild_kernels
-
-    calls = []
-    monkeypatch.setattr(kernels, "prepare", lambda: calls.append("built"))
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
-    cpu = resolve("smoke", None, {"train.device": "cpu", "train.compile": True})
-    thread = _prebuild_kernels(SimpleNamespace(use_ray=True, address=None), cpu)
-    thread.join(10)
-    assert calls == ["built"]
-    # a cluster's workers live elsewhere; without Ray the one process builds at its first compile;
-    # eager or GPU trials use no CPU kernels
-    assert _prebuild_kernels(SimpleNamespace(use_ray=True, address="10.0.0.1:6379"), cpu) is None
-    assert _prebuild_kernels(SimpleNamespace(use_ray=False, address=None), cpu) is None
-    assert _prebuild_kernels(SimpleNamespace(use_ray=True, address=None),
-                             resolve("smoke", None, {"train.device": "cpu", "train.compile": False})) is None
-    monkeypatch.setenv("RAY_ADDRESS", "10.0.0.1:6379")
-    assert _prebuild_kernels(SimpleNamespace(use_ray=True, address=None), cpu) is None
-    assert calls == ["built"]

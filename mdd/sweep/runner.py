@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -418,20 +417,6 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
     return meta, storage
 
 
-def _prebuild_kernels(opts: SweepOptions, cfg) -> threading.Thread | None:
-    """On a fresh machine the first CPU worker builds mdd's kernels while the others wait for it;
-    a local sweep's driver starts that build while Ray starts, so the workers find it built (or
-    nearly). Trials on a cluster's other nodes, or on GPUs, build nothing here."""
-    local = opts.use_ray and not (opts.address or os.environ.get("RAY_ADDRESS"))
-    if not (local and cfg.train.compile and devices.resolve(devices.check(cfg.train.device)) == "cpu"):
-        return None
-    from mdd import kernels
-
-    thread = threading.Thread(target=kernels.prepare, name="mdd-kernel-build", daemon=True)
-    thread.start()
-    return thread
-
-
 def _write_meta(out: Path, meta: dict) -> None:
     tmp = out / (SWEEP_FILE + ".partial")
     tmp.write_text(json.dumps(meta, indent=2))
@@ -451,7 +436,6 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         raise ConfigError("--trials, --workers and --seeds must be >= 1")
     profile_cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **opts.overrides})
     cpus = max(1, profile_cfg.train.threads)
-    _prebuild_kernels(opts, profile_cfg)
     cluster = RayCluster(opts.address, max(opts.workers * cpus, os.cpu_count() or 1), cpus) if opts.use_ray else None
     try:
         if cluster is not None:
