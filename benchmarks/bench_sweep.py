@@ -197,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     revs = {label: checkout(rev, work) for label, rev in (("baseline", args.baseline), ("change", args.change))}
     data = work / "data"
     sweep_args = SWEEP + PRESETS[args.preset]
+    patched: list[str] = []
     if not args.pruning:  # pruned trials do less work, and which are pruned depends on each commit's scores
         text = (revs["change"][0] / "mdd" / "sweep" / "spaces" / "maze2d.yaml").read_text()
         space = work / "maze2d-unpruned.yaml"
@@ -215,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"dataset preparation failed: {prep.stderr[-1000:]}")
     results: dict = {"machine": machine(), "sweep": sweep_args, "commits": {k: v[1] for k, v in revs.items()},
                      "date": time.strftime("%Y-%m-%d"), "runs": {},
-                     "patched_reporter": [] if args.pruning else patched}
+                     "patched_reporter": patched}
     for cache_state in caches:
         for label, (src, commit) in revs.items():
             cache = work / f"caches-{commit}"

@@ -403,7 +403,7 @@ def report_main(argv: list[str] | None = None) -> int:
     abl.add_argument("--seeds", type=int, default=1,
                      help="training seeds per run, train.seed FIRST..FIRST+N-1 (default 1)")
     abl.add_argument("--first-seed", type=int, default=0, metavar="FIRST",
-                     help="the first training seed (default 0; e.g. 1 for seeds a sweep's trials, seed 0, never used)")
+                     help="the first training seed (default 0; e.g. 1 for seeds a sweep, which trains seed 0, never used)")
     abl.add_argument("--schedule", action="append", default=[],
                      help="a schedule to run beside DV's, the paper's and the DV-J ablations (repeatable; e.g. "
                           "Table 1's MDD row where the paper states none)")

@@ -97,9 +97,8 @@ def _builder_lock(directory: Path | None):
     try:
         import fcntl
     except ImportError:  # no flock here: only the age rule below applies
-        yield False
-        return
-    if directory is None:
+        fcntl = None
+    if fcntl is None or directory is None:
         yield False
         return
     with open(directory / "mdd-build.flock", "a+") as handle:

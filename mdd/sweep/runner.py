@@ -485,7 +485,7 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         _write_meta(opts.out, meta)
         reporter = LocalReporter(study)
         executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], cpus, gpus, opts.workers,
-                                          _pruner(space), echo)
+                                          study.pruner, echo)
                               if cluster is not None
                               else InProcessExecutor(reporter))
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
