@@ -264,7 +264,7 @@ def test_a_stale_build_lock_of_a_killed_builder_is_removed_and_a_fresh_one_kept(
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     from torch.utils.cpp_extension import _get_build_directory
 
-    lock = Path(_get_build_directory("mdd_kernels", verbose=False)) / "lock"
+    lock = Path(_get_build_directory(kernels.build_name(), verbose=False)) / "lock"
     lock.parent.mkdir(parents=True, exist_ok=True)
     lock.touch()
     kernels._clear_stale_build_lock()

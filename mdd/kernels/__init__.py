@@ -16,8 +16,11 @@ Both are opaque ops to torch.compile, used only where they win (x86 with AVX-512
 on an AMD Zen 3, 0.96 of a cpu-profile decision, A/B in one process) and only under
 torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vector math).
 
-The sources are compiled by torch.utils.cpp_extension at the first ``prepare()`` (about 25 s) and
-cached on disk (TORCH_EXTENSIONS_DIR). A machine that cannot build them (no compiler) keeps
+The sources are compiled by torch.utils.cpp_extension at the first ``prepare()`` and cached on
+disk (TORCH_EXTENSIONS_DIR). The build is four translation units that ninja compiles side by side
+(the attention kernels of each dtype in their own, ``attention_heads.h`` shared), and on a CPU
+without AVX-512 it leaves those paths out (``build_name()``): on an AMD Zen 3 with 2 cores, 47-60 s
+became about 20 s (benchmarks/RESULTS.md). A machine that cannot build them (no compiler) keeps
 inductor's own code, with one warning; ``MDD_NO_KERNELS=1`` turns the kernels off.
 """
 
@@ -34,7 +37,8 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SOURCES = [Path(__file__).with_name(name) for name in ("gelu_tanh.cpp", "attention.cpp")]
+_SOURCES = [Path(__file__).with_name(name) for name in (
+    "gelu_tanh.cpp", "attention.cpp", "attention_f32.cpp", "attention_bf16.cpp")]
 _loaded = False  # read by TanhGELU's forward while dynamo traces it: a plain global, guarded as a constant
 
 
@@ -51,11 +55,21 @@ def cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+def _has_avx512() -> bool:
+    return {"avx512f", "avx512bw", "avx512dq"} <= cpu_flags()
+
+
+def build_name() -> str:
+    """The extension's name, by the vector units it is built for: a CPU without AVX-512 gets a
+    build without those paths (most of the compile time), and a home directory shared by
+    machines of both kinds keeps one of each."""
+    return "mdd_kernels" if _has_avx512() else "mdd_kernels_avx2"
+
+
 def worthwhile() -> bool:
     """The kernels beat inductor's code with AVX-512, or AVX2 and FMA (the scalar fallback is for correctness)."""
     flags = cpu_flags()
-    return platform.machine() in ("x86_64", "AMD64") and (
-        {"avx512f", "avx512bw", "avx512dq"} <= flags or {"avx2", "fma"} <= flags)
+    return platform.machine() in ("x86_64", "AMD64") and (_has_avx512() or {"avx2", "fma"} <= flags)
 
 
 @functools.lru_cache(maxsize=1)
@@ -85,7 +99,7 @@ def _build_directory() -> Path | None:
     try:  # where load() builds; a torch without this helper only loses the cleanup
         from torch.utils.cpp_extension import _get_build_directory
 
-        return Path(_get_build_directory("mdd_kernels", verbose=False))
+        return Path(_get_build_directory(build_name(), verbose=False))
     except Exception:
         return None
 
@@ -136,7 +150,8 @@ def _build() -> None:
         directory = _build_directory()
         with _builder_lock(directory) as exclusive:
             _clear_stale_build_lock(directory, any_age=exclusive)
-            load(name="mdd_kernels", sources=[str(p) for p in _SOURCES], extra_cflags=["-O3", "-fopenmp"],
+            load(name=build_name(), sources=[str(p) for p in _SOURCES],
+                 extra_cflags=["-O3", "-fopenmp", f"-DMDD_WITH_AVX512={int(_has_avx512())}"],
                  extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
     _register_python_side()
 

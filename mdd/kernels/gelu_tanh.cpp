@@ -12,7 +12,9 @@
 // CPUs with AVX2 and FMA but no AVX-512 get the fp32-grade math on 8 lanes for either dtype; any
 // other CPU gets the scalar loop.
 
-#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty_like.h>
 #include <ATen/Parallel.h>
 #include <c10/util/BFloat16.h>
 #include <torch/library.h>
@@ -167,8 +169,12 @@ void forward_range(const T* x, T* y, int64_t n) {
   int64_t i = 0;
 #ifdef MDD_X86
   switch (isa()) {
-    case Isa::kAvx512Bf16: i = forward_range_avx512bf16(x, y, n); break;
-    case Isa::kAvx512: i = forward_range_avx512(x, y, n); break;
+    case Isa::kAvx512Bf16:
+      if constexpr (kWithAvx512) i = forward_range_avx512bf16(x, y, n);
+      break;
+    case Isa::kAvx512:
+      if constexpr (kWithAvx512) i = forward_range_avx512(x, y, n);
+      break;
     case Isa::kAvx2: i = forward_range_avx2(x, y, n); break;
     case Isa::kScalar: break;
   }
@@ -182,8 +188,12 @@ void backward_range(const T* g, const T* x, T* out, int64_t n) {
   int64_t i = 0;
 #ifdef MDD_X86
   switch (isa()) {
-    case Isa::kAvx512Bf16: i = backward_range_avx512bf16(g, x, out, n); break;
-    case Isa::kAvx512: i = backward_range_avx512(g, x, out, n); break;
+    case Isa::kAvx512Bf16:
+      if constexpr (kWithAvx512) i = backward_range_avx512bf16(g, x, out, n);
+      break;
+    case Isa::kAvx512:
+      if constexpr (kWithAvx512) i = backward_range_avx512(g, x, out, n);
+      break;
     case Isa::kAvx2: i = backward_range_avx2(g, x, out, n); break;
     case Isa::kScalar: break;
   }

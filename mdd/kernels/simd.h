@@ -14,6 +14,13 @@
 
 namespace mdd_simd {
 
+// A build for a CPU without AVX-512 leaves its paths out (MDD_WITH_AVX512=0): they are most of
+// the compile time, and such a CPU could never run them.
+#ifndef MDD_WITH_AVX512
+#define MDD_WITH_AVX512 1
+#endif
+constexpr bool kWithAvx512 = MDD_WITH_AVX512;
+
 #ifdef MDD_X86
 #define MDD_AVX512 __attribute__((target("avx512f,avx512bw,avx512dq")))
 #define MDD_AVX512_BF16 __attribute__((target("avx512f,avx512bw,avx512dq,avx512bf16")))
@@ -133,7 +140,7 @@ enum class Isa { kScalar, kAvx2, kAvx512, kAvx512Bf16 };
 
 inline Isa isa() {
   static const Isa best = [] {
-    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+    if (kWithAvx512 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
         __builtin_cpu_supports("avx512dq"))
       return __builtin_cpu_supports("avx512bf16") ? Isa::kAvx512Bf16 : Isa::kAvx512;
     if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return Isa::kAvx2;
