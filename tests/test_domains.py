@@ -71,6 +71,7 @@ def test_an_untrainable_dataset_is_rejected_before_any_worker(empty_data_dir, ca
 
     monkeypatch.setattr(Maze2DTask, "generate_dataset", never_reaches)
     monkeypatch.setattr(runner, "RayExecutor", lambda *a, **k: pytest.fail("a worker was started"))
+    monkeypatch.setattr(runner, "start_workers", lambda *a, **k: pytest.fail("a worker was started"))
     code = sweep_main(["maze2d", "--trials", "1", "--profile", "smoke", "--tasks", "maze2d-umaze",
                        "--no-mlflow", "--out", str(empty_data_dir / "sweep")])
     err = capsys.readouterr().err.strip().splitlines()

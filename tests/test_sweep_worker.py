@@ -87,3 +87,32 @@ def test_two_compiled_trials_in_one_worker_equal_each_run_alone(tmp_path, monkey
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     _check_two_trials_in_one_worker_equal_each_alone(
         tmp_path, {"train.steps": 30, "train.compile": True, "plan.compile": True}, atol=1e-5)
+
+
+def test_a_workers_warm_up_that_fails_still_leaves_a_worker(monkeypatch):
+    """The warm-up only pre-pays a first trial's setup: an MLflow store or kernel build that fails
+    there must not kill the actor (Ray would restart it forever); the trial meets the error itself."""
+    from mdd import kernels, tracking
+    from mdd.sweep.runner import TrialWorker
+
+    calls = []
+
+    def broken(*a, **k):
+        calls.append("called")
+        raise RuntimeError("store unreachable")
+
+    monkeypatch.setattr(tracking, "client", broken)
+    monkeypatch.setattr(kernels, "prepare", broken)
+    worker = TrialWorker(cpu_kernels=True, track=True)
+    assert hasattr(worker, "run") and calls == ["called"]  # the first failure ends the warm-up
+
+
+def test_a_worker_warms_up_the_mlflow_store_its_trials_log_to(tmp_path, monkeypatch):
+    from mdd import tracking
+    from mdd.sweep.runner import TrialWorker
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setattr(tracking, "_READY", set())
+    TrialWorker(cpu_kernels=False, track=True)
+    assert uri in tracking._READY and (tmp_path / "mlflow.db").exists()

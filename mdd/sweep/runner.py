@@ -156,7 +156,11 @@ class RayCluster:
         if self.address:
             kwargs["address"] = self.address
         else:
-            kwargs.update(address="local", num_cpus=num_cpus)
+            # No idle workers prestarted for the driver: the sweep's actors start their own
+            # processes (with the runtime env above), and on a small machine the prestarted ones
+            # only compete with them for the cores while they import.
+            kwargs.update(address="local", num_cpus=num_cpus,
+                          _system_config={"prestart_worker_first_driver": False, "enable_worker_prestart": False})
         self.started_here = not ray.is_initialized()
         try:
             ray.init(**kwargs)
@@ -258,8 +262,8 @@ class RayExecutor:
     checkpoints; a trial whose retries are spent comes back as WorkerLost for the driver to re-enqueue.
     """
 
-    def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, cpus: int, gpus: float,
-                 workers: int, pruner: optuna.pruners.BasePruner, echo: Callable[[str], None] = print):
+    def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, workers: list,
+                 pruner: optuna.pruners.BasePruner, echo: Callable[[str], None] = print):
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         ray = self.ray = cluster.ray
@@ -268,8 +272,7 @@ class RayExecutor:
         # The reporter talks to the study's storage, which lives beside the driver.
         self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name, pruner)
-        worker = ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=-1, max_task_retries=0)(TrialWorker)
-        self.idle = [worker.remote() for _ in range(workers)]
+        self.idle = list(workers)  # start_workers' actors
         self.refs: dict[Any, tuple[TrialSpec, Any, int]] = {}  # in flight: ref -> (spec, its worker, losses so far)
         self.waiting: list[tuple[float, TrialSpec, Any, int]] = []  # lost, to run again at a time
 
@@ -319,13 +322,36 @@ class RayExecutor:
         self.idle, self.refs, self.waiting = [], {}, []
 
 
-class TrialWorker:
-    """Ray actor: runs one trial at a time in a process that lives as long as the sweep."""
+def start_workers(cluster: RayCluster, count: int, cpus: int, gpus: float, cpu_kernels: bool, track: bool) -> list:
+    """``count`` TrialWorker actors, each holding ``cpus`` CPUs and ``gpus`` GPUs; Ray restarts one whose process dies."""
+    worker = cluster.ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=-1, max_task_retries=0)(TrialWorker)
+    return [worker.remote(cpu_kernels, track) for _ in range(count)]
 
-    def __init__(self):
+
+class TrialWorker:
+    """Ray actor: runs one trial at a time in a process that lives as long as the sweep.
+
+    It is started before the driver has started its MLflow run and the first trial, and spends that
+    time on what every first trial pays otherwise (MLflow's import and store, matplotlib, mdd's CPU
+    kernels: about 5 s warm here, the kernels' build cold). A warm-up that fails only costs the
+    time: the trial does the same again and reports its own error.
+    """
+
+    def __init__(self, cpu_kernels: bool = False, track: bool = False):
         import warnings
 
         warnings.filterwarnings("ignore")
+        try:
+            import matplotlib.pyplot  # noqa: F401 (the trial's schedule figure)
+
+            if track:
+                tracking.client()
+            if cpu_kernels:  # trials compiled on the CPU
+                from mdd import kernels
+
+                kernels.prepare()
+        except Exception:  # noqa: BLE001 (see the docstring)
+            pass
 
     def run(self, spec: TrialSpec, reporter_handle) -> TrialResult:
         return run_trial(spec, _ActorReporter(reporter_handle))
@@ -475,6 +501,10 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
 
     root = Path(meta["storage_path"]) / "datasets" if meta.get("storage_path") else None
     datasets = {t.name: ensure_dataset(t, root) for t in tasks}
+    # Started now (not before the datasets exist: a generation holds no cluster resources), they warm
+    # up while the driver starts its MLflow run.
+    compiled_on_cpu = device == "cpu" and (profile_cfg.train.compile or profile_cfg.plan.compile)
+    workers = start_workers(cluster, opts.workers, cpus, gpus, compiled_on_cpu, opts.track) if cluster is not None else []
     meta.update({"trials": opts.trials, "workers": opts.workers, "device": device, "gpus_per_trial": gpus})
     overrides = {**space.overrides, **opts.overrides, "train.device": device}
     with tracking.run("mdd-sweep", run_name=f"sweep {opts.domain}", run_id=meta.get("mlflow_run_id"),
@@ -484,8 +514,7 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         meta["mlflow_run_id"] = parent.run_id
         _write_meta(opts.out, meta)
         reporter = LocalReporter(study)
-        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], cpus, gpus, opts.workers,
-                                          study.pruner, echo)
+        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], workers, study.pruner, echo)
                               if cluster is not None
                               else InProcessExecutor(reporter))
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
