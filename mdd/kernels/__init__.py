@@ -19,8 +19,8 @@ torch.compile; eager code keeps PyTorch's ops (``simd.h`` holds their shared vec
 The sources are compiled by torch.utils.cpp_extension at the first ``prepare()`` and cached on
 disk (TORCH_EXTENSIONS_DIR). The build is four translation units that ninja compiles side by side
 (the attention kernels of each dtype in their own, ``attention_heads.h`` shared), and on a CPU
-without AVX-512 it leaves those paths out (``build_name()``): on an AMD Zen 3 with 2 cores, 47-60 s
-became about 20 s (benchmarks/RESULTS.md). A machine that cannot build them (no compiler) keeps
+without AVX-512 it leaves those paths out (``build_name()``): on an AMD Zen 3 with 2 cores, 37-40 s
+became 20-21 s (benchmarks/RESULTS.md). A machine that cannot build them (no compiler) keeps
 inductor's own code, with one warning; ``MDD_NO_KERNELS=1`` turns the kernels off.
 """
 
