@@ -5,8 +5,8 @@ sweep in its own folder, unpruned and with the random sampler unless ``--pruning
 does less work, and which trials are pruned, or which schedules TPE proposes next, depends on each
 commit's scores; a commit whose Ray reporter ignored the space's pruner, as every one before the
 fix did, is patched in its scratch worktree to honour it), in this order: baseline cold, change cold,
-baseline warm, change warm. "Cold" starts from empty compile caches (inductor's, and the one
-mdd's CPU kernels are built into, as on a fresh machine); "warm" reuses the caches its own cold
+baseline warm, change warm. "Cold" starts from empty compile caches (inductor's with its precompiled
+headers, and the one mdd's CPU kernels are built into, as on a fresh machine); "warm" reuses the caches its own cold
 run left. Both commits read one dataset, generated before any timing. With ``--quickstart``
 the README's main job also runs under each commit, cold. With ``--breakdown`` a probe measures,
 in one process per commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
@@ -111,7 +111,11 @@ def honour_no_pruner(src: Path) -> bool:
 
 
 def env_for(src: Path, cache: Path, data: Path, home: Path) -> dict[str, str]:
+    # Inductor keeps its precompiled headers under the temp directory, not TORCHINDUCTOR_CACHE_DIR:
+    # TMPDIR makes them part of this cache (Ray's session folder stays in /tmp).
+    (cache / "tmp").mkdir(parents=True, exist_ok=True)
     return {**os.environ, "PYTHONPATH": str(src), "TORCHINDUCTOR_CACHE_DIR": str(cache / "inductor"),
+            "TMPDIR": str(cache / "tmp"), "RAY_TMPDIR": "/tmp",
             "TORCH_EXTENSIONS_DIR": str(cache / "extensions"), "MDD_DATA_DIR": str(data),
             "MLFLOW_TRACKING_URI": f"sqlite:///{home / 'mlflow.db'}", "PYTHONWARNINGS": "ignore",
             "RAY_ADDRESS": "", "TQDM_DISABLE": "1"}

@@ -130,21 +130,21 @@ class Compiled:
                 # against oneDNN: about 15% off a DiT forward here, for a minute or more of extra cold compiling.
                 # Compilation happens at the first call, and an inference graph has no backward, so
                 # these are patched around the calls. Autotuning benchmarks every GEMM's candidates once
-                # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that, and
-                # the C++ wrapper, which calls the graph's kernels without a Python frame per call
-                # (2-5% off a decision here, A/B in one process, for seconds more of compiling).
-                self.config = {"freezing": True}
+                # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that.
+                self.config = {"freezing": True, **cpu_wrapper()}
                 if cpu_gemm.install():  # with autotuning, inductor's autotuner picks among its own choices
                     self.gemm = "mkl" if gemm == "timed" and autotune else gemm
                 if autotune:
                     self.config.update({"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
-                                        "max_autotune_report_choices_stats": False, "cpp_wrapper": True})
+                                        "max_autotune_report_choices_stats": False})
                     _quiet_autotune()
-            elif not inference and kind == "cpu":
+            elif inference and kind == "cpu":
+                self.config = cpu_wrapper()  # patched around the calls, as above
+            elif kind == "cpu":
                 # Training graphs get the C++ wrapper as a compile option (their backward compiles at
                 # the first backward call, outside any patch around the forward): about 3% off a
-                # cpu-profile iteration (A/B in one process, 1 thread), none at the paper's, no slower to compile.
-                self.options = {"cpp_wrapper": True}
+                # cpu-profile iteration (A/B in one process, 1 thread), none at the paper's.
+                self.options = cpu_wrapper()
             if kind == "cpu":
                 kernels.prepare()  # before tracing: the build must not happen inside dynamo
             self.mode = "reduce-overhead" if inference and kind == "cuda" else None  # CUDA graphs
@@ -179,7 +179,11 @@ class Compiled:
         if self.compiled is None or not _is_compile_failure(exc):
             return False
         name = type(self.module).__name__
-        if self.config.pop("cpp_wrapper", False) | self.options.pop("cpp_wrapper", False):
+        wrapped = False
+        for options in (self.config, self.options):
+            wrapped |= bool(options.pop("cpp_wrapper", False))
+            options.pop("cpp_wrapper_build_separate", None)
+        if wrapped:
             log.warning("torch.compile failed with the C++ wrapper (%s): retrying %s without it",
                         exc.__class__.__name__, name)
             self._compile()
@@ -187,6 +191,23 @@ class Compiled:
             log.warning("torch.compile failed (%s): running %s eagerly", exc.__class__.__name__, name)
             self.compiled = None
         return True
+
+
+def cpu_wrapper() -> dict:
+    """Inductor options for a CPU graph: its C++ wrapper (the graph's kernels called without a Python
+    frame each), built as two translation units, the wrapper at -O1 and the kernels at -O3 (both
+    on precompiled headers), where torch has that option.
+
+    Built as one unit, everything is compiled at -O3: a cold quick-profile training graph spent
+    17 and 23 s in g++ for its forward and backward, against 8 s each split. An unwrapped
+    (Python wrapper) inference graph compiles each of its kernels as a module of its own.
+    """
+    import torch._inductor.config as inductor_config
+
+    options = {"cpp_wrapper": True}
+    if hasattr(inductor_config, "cpp_wrapper_build_separate"):
+        options["cpp_wrapper_build_separate"] = True
+    return options
 
 
 def _quiet_autotune() -> None:

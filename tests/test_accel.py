@@ -91,7 +91,7 @@ def test_a_failing_compiler_falls_back_to_eager_once(monkeypatch, caplog):
 
     model = _tiny_planner()
     fn = accel.Compiled(model, enabled=True, device="cpu")
-    assert fn.options == {"cpp_wrapper": True}  # a CPU training graph: tested below, dropped first
+    assert fn.options == accel.cpu_wrapper()  # a CPU training graph: tested below, dropped first
     fn.options = {}
     fn.compiled = broken
     x, t = torch.randn(2, 6, 3), torch.rand(2)
@@ -106,7 +106,7 @@ def test_a_failing_cpp_wrapper_is_dropped_before_eager(caplog):
 
     model = _tiny_planner().eval()
     fn = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False)
-    fn.config["cpp_wrapper"] = True  # as autotune=True sets it, without autotuning's compile time
+    assert fn.config["cpp_wrapper"]  # every CPU graph starts with the C++ wrapper
 
     def broken(*args, **kwargs):
         raise BackendCompilerFailed("inductor", RuntimeError("C++ wrapper did not build"), None)
@@ -115,8 +115,25 @@ def test_a_failing_cpp_wrapper_is_dropped_before_eager(caplog):
     x, t = torch.randn(2, 6, 3), torch.rand(2)
     with torch.no_grad():
         torch.testing.assert_close(fn(x, t), model(x, t), atol=1e-5, rtol=1e-4)
-    assert fn.is_compiled and "cpp_wrapper" not in fn.config  # compiled again, with the Python wrapper
+    assert fn.is_compiled and fn.config == {"freezing": True}  # compiled again, with the Python wrapper
     assert "retrying DiTPlanner without it" in caplog.text and "eagerly" not in caplog.text
+
+
+def test_cpu_graphs_build_their_cpp_wrapper_in_two_parts():
+    """The wrapper at -O1 and the kernels at -O3, where torch has the option (2.13 and 2.14 do)."""
+    assert accel.cpu_wrapper() == {"cpp_wrapper": True, "cpp_wrapper_build_separate": True}
+    assert accel.cpu_wrapper() is not accel.cpu_wrapper()  # each graph's own, dropped on failure
+
+
+@pytest.mark.slow
+def test_an_unfrozen_inference_graph_with_the_cpp_wrapper_matches_eager():
+    model = _tiny_planner().eval()
+    fn = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False, freeze=False)
+    assert fn.config == accel.cpu_wrapper() and not fn.frozen
+    x, t = torch.randn(4, 6, 3), torch.rand(4)
+    with torch.no_grad():
+        torch.testing.assert_close(fn(x, t), model(x, t), atol=1e-5, rtol=1e-4)
+    assert fn.is_compiled  # built, not fallen back to eager
 
 
 def test_compile_can_be_switched_off():
@@ -130,7 +147,7 @@ def test_inference_autotuning_is_a_switch():
     tuned = accel.Compiled(model, enabled=True, device="cpu", inference=True)
     plain = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False)
     assert tuned.config["freezing"] and tuned.config["max_autotune"] and tuned.config["cpp_wrapper"]
-    assert plain.config == {"freezing": True}  # frozen weights, no GEMM autotuning, the Python wrapper
+    assert plain.config == {"freezing": True, **accel.cpu_wrapper()}  # frozen weights, no GEMM autotuning
     x, t = torch.randn(4, 6, 3), torch.rand(4)
     with torch.no_grad():
         torch.testing.assert_close(plain(x, t), model(x, t), atol=1e-5, rtol=1e-4)
