@@ -102,7 +102,7 @@ class PlanConfig:
     # per process and shape, which a sweep worker reuses. auto = frozen where autotune is on (its GEMM
     # templates need frozen weights); on Zen 3 fp32 without autotune both decide equally fast.
     freeze: str = "auto"  # "auto", "on" or "off"
-    autotune: bool = True  # CPU, frozen graphs: autotune inductor's GEMM templates, C++ wrapper (faster decisions, longer compile)
+    autotune: bool = True  # CPU, frozen graphs: autotune inductor's GEMM templates (faster decisions, longer compile)
     gemm: str = "timed"  # CPU fp32 frozen Linears: "timed" (MKL or oneDNN, faster per shape), "mkl", "onednn"
     keep_freed_memory: bool = True  # as train.keep_freed_memory, for an evaluating process
 
