@@ -5,9 +5,9 @@ sweep in its own folder, unpruned and with the random sampler unless ``--pruning
 does less work, and which trials are pruned, or which schedules TPE proposes next, depends on each
 commit's scores; a commit whose Ray reporter ignored the space's pruner, as every one before the
 fix did, is patched in its scratch worktree to honour it), in this order: baseline cold, change cold,
-baseline warm, change warm. "Cold" starts from empty compile caches (inductor's with its precompiled
-headers, and the one mdd's CPU kernels are built into, as on a fresh machine); "warm" reuses the caches its own cold
-run left. Both commits read one dataset, generated before any timing. With ``--quickstart``
+baseline warm, change warm. "Cold" starts from empty compile caches (inductor's with its
+precompiled headers, and the one mdd's CPU kernels are built into, as on a fresh machine); "warm"
+reuses the caches its own cold run left. Both commits read one dataset, generated before any timing. With ``--quickstart``
 the README's main job also runs under each commit, cold. With ``--breakdown`` a probe measures,
 in one process per commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
 a second trainer in the process), an evaluation's first decision (the 1st, 2nd and 9th
