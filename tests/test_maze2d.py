@@ -95,3 +95,20 @@ def test_evaluation_plans_only_for_episodes_that_have_not_arrived():
     assert sizes[0] == 4 and sizes == sorted(sizes, reverse=True) and len(sizes) == arrivals[-1] + 1
     for k, t in enumerate(arrivals[:-1]):  # after the k-th arrival, k+1 fewer rows
         assert sizes[int(t) + 1] <= 3 - k
+
+
+
+@pytest.mark.parametrize("name", ["maze2d-umaze", "antmaze-medium-diverse", "waypoint-ant"])
+def test_a_maze_env_leaves_no_file_in_the_temp_directory(name, tmp_path, monkeypatch):
+    import tempfile
+
+    from mdd.tasks.antmaze.controller import WaypointAnt
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where gymnasium-robotics writes its maze XML
+    make = WaypointAnt if name == "waypoint-ant" else get_task(name).make_env
+    for _ in range(3):
+        env = make()
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        env.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -35,6 +35,24 @@ def robotics():
     return module
 
 
+
+def make_maze_env(env_id: str, **kwargs):
+    """``gym.make(env_id, **kwargs)`` for a gymnasium-robotics maze (PointMaze, AntMaze), without
+    the file it leaves behind: 1.4.2's mazes write their MuJoCo XML to the temp directory as
+    ``ant_maze<time>.xml`` and never delete it (one per env: 50 per 50-episode evaluation). The
+    model is loaded by the time ``make`` returns, so the file is removed then."""
+    import gymnasium
+
+    robotics()
+    env = gymnasium.make(env_id, **kwargs)
+    xml = getattr(env.unwrapped, "tmp_xml_file_path", None)
+    if xml and os.path.basename(xml).startswith("ant_maze") and os.path.isfile(xml):
+        try:
+            os.remove(xml)
+        except OSError:  # another process's, or already gone: only litter
+            pass
+    return env
+
 # Environment seeds: data generation seeds its envs below 2**31 (Kitchen's demo i of seed s uses
 # s * 1_000_003 + i, the mazes draw from [0, 2**31)); evaluation episodes start at
 # EVAL_SEED_BASE, so no evaluation starts where a training demonstration started.

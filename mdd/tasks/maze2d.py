@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.tasks import register
-from mdd.tasks.base import REFERENCE_SEED, Policy, ReferenceScores, Task, episode_seed, robotics
+from mdd.tasks.base import REFERENCE_SEED, Policy, ReferenceScores, Task, episode_seed, make_maze_env, robotics
 from mdd.tasks.grid import MazeGrid
 
 GOAL_RADIUS = 0.5
@@ -60,8 +60,8 @@ class Maze2DTask(Task):
 
     def make_env(self, max_episode_steps: int | None = None) -> gym.Env:
         _maps()
-        return gym.make(self.env_id, continuing_task=True, reset_target=False,
-                        max_episode_steps=max_episode_steps or self.episode_steps, **self.env_kwargs)
+        return make_maze_env(self.env_id, continuing_task=True, reset_target=False,
+                             max_episode_steps=max_episode_steps or self.episode_steps, **self.env_kwargs)
 
     # -- data -----------------------------------------------------------------------------
     def generate_dataset(self, size: int, seed: int = 0, progress: bool = True) -> Dataset:

@@ -30,7 +30,7 @@ from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.errors import DatasetError, MddError
 from mdd.tasks import register
-from mdd.tasks.base import Policy, ReferenceScores, Task, episode_seed, robotics
+from mdd.tasks.base import Policy, ReferenceScores, Task, episode_seed, make_maze_env, robotics
 from mdd.tasks.grid import MazeGrid
 from mdd.tasks.antmaze.controller import FALLEN_Z, Controller
 
@@ -87,8 +87,8 @@ class AntMazeTask(Task):
         _maps()
         with warnings.catch_warnings():  # -v4 is chosen on purpose: its 27-dim observation is D4RL's
             warnings.simplefilter("ignore", DeprecationWarning)
-            return gym.make(self.env_id, continuing_task=True, reset_target=False,
-                            max_episode_steps=EPISODE_STEPS + 1)
+            return make_maze_env(self.env_id, continuing_task=True, reset_target=False,
+                                 max_episode_steps=EPISODE_STEPS + 1)
 
     def _cells(self, grid: MazeGrid) -> list[tuple[int, int]]:
         if self.style == "play":

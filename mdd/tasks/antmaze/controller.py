@@ -64,13 +64,12 @@ class WaypointAnt(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, episode_steps: int = TRAIN_EPISODE_STEPS):
-        from mdd.tasks.base import robotics
+        from mdd.tasks.base import make_maze_env
 
-        robotics()
         with warnings.catch_warnings():  # -v4 on purpose: the mazes' D4RL-like observation
             warnings.simplefilter("ignore", DeprecationWarning)
-            self.env = gym.make(TRAIN_ENV, continuing_task=True, reset_target=False,
-                                max_episode_steps=episode_steps + 1).unwrapped
+            self.env = make_maze_env(TRAIN_ENV, continuing_task=True, reset_target=False,
+                                     max_episode_steps=episode_steps + 1).unwrapped
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (29,), np.float32)
         self.action_space = self.env.action_space
         self.episode_steps = episode_steps
