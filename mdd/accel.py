@@ -29,6 +29,11 @@ def cpu_has_bf16_units() -> bool:
     return bool(kernels.cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
+def precision_name(dtype: torch.dtype | None) -> str:
+    """How a network computed, for a run's record: "bf16", "fp16" or "fp32" (``compute_dtype``'s None)."""
+    return {torch.bfloat16: "bf16", torch.float16: "fp16"}.get(dtype, "fp32")
+
+
 def compute_dtype(precision: str, device: str | torch.device) -> torch.dtype | None:
     """The autocast dtype for ``precision`` on ``device``; None means plain fp32."""
     if precision not in PRECISIONS:

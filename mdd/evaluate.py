@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mdd import checkpoint, device as devices, provenance, tracking
+from mdd import accel, checkpoint, device as devices, provenance, tracking
 from mdd.agent import Agent
 from mdd.data.windows import Normalizer
 from mdd.config import Config
@@ -43,6 +43,7 @@ class EvalResult:
     episode_seeds: list[int]  # first and last environment seed of the episodes (disjoint from the data's)
     method: str = "mdd"  # "mdd" (the planner, under ``schedule``) or "bc"
     recipe: int | None = None  # the evaluating code's computation version (the run's own may be older)
+    precision: str = ""  # how the policy's networks computed here ("bf16", "fp32"); "" before it was recorded
 
     def summary(self) -> str:
         return (f"{self.task} {self.schedule or self.method}: normalized {self.normalized_mean:.1f} ± {self.normalized_se:.1f} "
@@ -118,6 +119,7 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
         normalized=[float(x) for x in normalized],
         episode_seeds=[episode_seed(seed, 0), episode_seed(seed, episodes - 1)],
         method=state.get("method", "mdd"), recipe=provenance.RECIPE,
+        precision=accel.precision_name(getattr(planner, "dtype", None)),
     )
     path = Path(run_dir) / EVAL_FILE
     tmp = path.with_name(path.name + ".partial")

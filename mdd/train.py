@@ -223,12 +223,22 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def _run_info(run_dir: Path) -> dict:
+    """The run.json an earlier start in ``run_dir`` wrote ({} if none)."""
+    try:
+        return json.loads((run_dir / RUN_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def _started_run_id(run_dir: Path) -> str | None:
     """The MLflow run of an earlier start in ``run_dir`` (its run.json), continued rather than duplicated."""
-    try:
-        return json.loads((run_dir / RUN_FILE).read_text()).get("mlflow_run_id") or None
-    except (OSError, ValueError):
-        return None
+    return _run_info(run_dir).get("mlflow_run_id") or None
+
+
+def _joined(values: list[str], new: str) -> list[str]:
+    """``values`` (empty ones dropped) with ``new`` after them, each once, in order."""
+    return list(dict.fromkeys([v for v in values if v] + [new]))
 
 
 def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir: str | os.PathLike,
@@ -267,10 +277,16 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     seconds_before = float(state.get("train_seconds", 0.0)) if state is not None else 0.0
     label = str(schedule) if schedule is not None else method
+    # A resumed run keeps what trained its earlier steps: the first commit, and every commit and
+    # compute precision (bf16 where the CPU or GPU has bf16 units under "auto") that trained a part.
+    before = _run_info(run_dir) if state is not None else {}
+    commits = _joined(before.get("commits") or [before.get("commit", "")], provenance.commit())
     info = {"task": task.name, "schedule": label, "method": method, "profile": profile, "dataset": dataset_source,
             "dataset_generator": str(dataset.meta.get("generator", "user")),
             "dataset_generator_version": str(dataset.meta.get("generator_version", "")),
-            "dataset_steps": len(dataset), "commit": provenance.commit(), "recipe": provenance.RECIPE,
+            "dataset_steps": len(dataset), "commit": commits[0], "commits": commits, "recipe": provenance.RECIPE,
+            "precision": "+".join(_joined(before.get("precision", "").split("+"),
+                                          accel.precision_name(getattr(trainer, "dtype", None)))),
             "config": cfg.to_dict()}
 
     params = {"task": task.name, "domain": task.domain, "schedule": label, "method": method,
@@ -280,7 +296,7 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
     tags = {"mdd.task": task.name, "mdd.domain": task.domain, "mdd.schedule": label, "mdd.method": method,
             "mdd.profile": profile, "mdd.dataset_generator": info["dataset_generator"],
             "mdd.dataset_generator_version": info["dataset_generator_version"], "mdd.commit": info["commit"],
-            "mdd.recipe": str(provenance.RECIPE),
+            "mdd.recipe": str(provenance.RECIPE), "mdd.commits": " ".join(commits), "mdd.precision": info["precision"],
             "mdd.machine": provenance.machine(),
             "mdd.seed": str(cfg.train.seed), **(extra_tags or {})}
     total = trainer.total_steps

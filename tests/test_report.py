@@ -388,6 +388,50 @@ def test_a_cell_never_pools_recipes_or_datasets_and_flags_unclean_commits():
     assert old_cell.seeds == 2 and old_cell.unclean == 1 and "1 not from a clean commit" in old_cell.text()
 
 
+
+def test_a_cell_never_pools_bf16_and_fp32_runs_and_a_resumed_runs_every_commit_counts():
+    """Under precision "auto" one config computes in bf16 on a machine with bf16 units and in fp32
+    on one without: the same settings, other numbers."""
+    from mdd.report import tables
+
+    ms = tables.measurements([
+        _record("a", 50.0, precision="bf16", eval_precision="bf16"), _record("b", 60.0, precision="bf16"),
+        _record("c", 90.0, precision="fp32", eval_precision="fp32"),
+        _record("d", 20.0, precision="bf16", eval_precision="fp32"),
+        _record("e", 30.0, precision="bf16", eval_precision="bf16", commits=["0123456789ab", "89abcdef0123+dirty"]),
+        _record("f", 40.0),  # before precisions were recorded
+    ])
+    dv = [r for r in tables.build_table1(ms).rows if r.method == "DV" and r.source == "measured"]
+    notes = sorted(r.note.rsplit("; ", 1)[-1] for r in dv)
+    assert notes == ["bf16", "bf16, evaluated in fp32", "fp32", "recipe 2"]
+    bf16 = next(r for r in dv if r.note.endswith("; bf16")).cells["maze2d-umaze"]
+    assert bf16.seeds == 3 and bf16.unclean == 1  # e: a part of it was trained from a dirty tree
+    assert next(r for r in dv if r.note.endswith("; fp32")).cells["maze2d-umaze"].mean == 91.0
+
+
+def test_a_resumed_run_keeps_every_commit_and_precision_that_trained_it(tmp_path, umaze_dataset_path, monkeypatch):
+    import json
+
+    from mdd import accel, provenance
+    from mdd.config import resolve
+    from mdd.data import storage
+    from mdd.schedule import Schedule
+    from mdd.tasks import get_task
+    from mdd.train import RUN_FILE, train
+
+    task, ds = get_task("maze2d-umaze"), storage.load(umaze_dataset_path)
+    cfg = resolve("smoke", {}, {"train.steps": 4, "train.precision": "fp32"})
+    monkeypatch.setattr(provenance, "commit", lambda: "aaaaaaaaaaaa")
+    train(task, Schedule.parse("15x31"), cfg, ds, tmp_path, progress=False, track=False, stop_after=2)
+    info = json.loads((tmp_path / RUN_FILE).read_text())
+    assert info["commit"] == "aaaaaaaaaaaa" and info["commits"] == ["aaaaaaaaaaaa"] and info["precision"] == "fp32"
+    monkeypatch.setattr(provenance, "commit", lambda: "bbbbbbbbbbbb")
+    monkeypatch.setattr(accel, "precision_name", lambda dtype: "bf16")  # resumed on a machine with bf16 units
+    train(task, Schedule.parse("15x31"), cfg, ds, tmp_path, resume=True, progress=False, track=False)
+    info = json.loads((tmp_path / RUN_FILE).read_text())
+    assert info["commit"] == "aaaaaaaaaaaa" and info["commits"] == ["aaaaaaaaaaaa", "bbbbbbbbbbbb"]
+    assert info["precision"] == "fp32+bf16"
+
 def test_a_learning_curve_never_joins_two_runs_evaluated_at_other_steps():
     """Two 5k-step runs of one setting, one evaluated at 1k and the other at 2k and 5k: two series,
     not one curve whose 1k point is another run's (the AntMaze curve did that)."""

@@ -1,7 +1,7 @@
 """Learning curves: normalized score against training steps, with the BC floor drawn in.
 
 A series is the runs (training seeds) of one setting (profile, data, schedule, planned length,
-variant, recipe) of a task that were evaluated at the same steps (``mdd-train --eval-at``), or
+variant, recipe, precision) of a task that were evaluated at the same steps (``mdd-train --eval-at``), or
 part-way through (a run stopped before its planned steps); each point pools those runs at one
 step, like a table cell. Runs evaluated at other steps form another series: a curve never joins
 one run's early points to another run's later ones.
@@ -36,7 +36,7 @@ class Curve:
 def _series_label(m: Measurement, runs: int, steps) -> str:
     return (f"{m.schedule}, {m.profile} profile, {m.data} data, {runs} run{'s' if runs != 1 else ''} of "
             f"{m.planned} steps evaluated at {'/'.join(map(str, steps))}" + (f", {m.variant}" if m.variant else "")
-            + (f", recipe {m.recipe}" if m.recipe else ""))
+            + (f", recipe {m.recipe}" if m.recipe else "") + (f", {m.precision}" if m.precision else ""))
 
 
 def _run_of(m: Measurement) -> str:
@@ -50,7 +50,8 @@ def curves(ms: list[Measurement]) -> dict[str, Curve]:
         evaluated.setdefault(_run_of(m), set()).add(m.steps)
 
     def key_of(m: Measurement):
-        return (m.profile, m.data, m.schedule, m.planned, m.variant, m.recipe, tuple(sorted(evaluated[_run_of(m)])))
+        return (m.profile, m.data, m.schedule, m.planned, m.variant, m.recipe, m.precision,
+                tuple(sorted(evaluated[_run_of(m)])))
 
     for task in sorted({m.task for m in ms}):
         planner = [m for m in ms if m.task == task and m.method == "mdd"]

@@ -50,7 +50,8 @@ def config_hash(config: dict[str, dict[str, Any]]) -> str:
 def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str, config: dict, steps: int,
             dataset: str, generator: str, generator_version: str, dataset_steps: int | None, commit: str,
             normalized: list[float], eval_seed: int, train_seconds: float | None, eval_seconds: float | None,
-            machine: str, recipe: int | None, eval_recipe: int | None) -> dict[str, Any]:
+            machine: str, recipe: int | None, eval_recipe: int | None, precision: str = "",
+            eval_precision: str = "", commits: list[str] | None = None) -> dict[str, Any]:
     from mdd.report.tables import variant_of
     from mdd.tasks import get_task
 
@@ -67,6 +68,10 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
         "data_generator": generator, "data_generator_version": generator_version, "commit": commit,
         "recipe": recipe,  # mdd.provenance.RECIPE of the code that trained it; None: not recorded
         "eval_recipe": eval_recipe,  # and of the code that evaluated it; None: not recorded (the same)
+        "commits": commits or [commit],  # every commit that trained a part of it (resumed runs), first first
+        # How the networks computed: "bf16" or "fp32" in training ("bf16+fp32": resumed on another
+        # machine) and in this evaluation; "" where not recorded (records before 2026-12-20).
+        "precision": precision, "eval_precision": eval_precision,
         "episodes": len(scores), "eval_seed": int(eval_seed),
         "normalized_mean": round(sum(scores) / len(scores), 4) if scores else None, "normalized": scores,
         "train_seconds": None if train_seconds is None else round(float(train_seconds), 1),
@@ -89,7 +94,9 @@ def record_from_run(run_dir: str | os.PathLike, result) -> dict[str, Any]:
         generator_version=info.get("dataset_generator_version", ""), dataset_steps=info.get("dataset_steps"),
         commit=info.get("commit") or provenance.commit(), normalized=result.normalized, eval_seed=result.seed,
         train_seconds=state.get("train_seconds"), eval_seconds=result.seconds, machine=provenance.machine(),
-        recipe=info.get("recipe"), eval_recipe=getattr(result, "recipe", None))
+        recipe=info.get("recipe"), eval_recipe=getattr(result, "recipe", None),
+        precision=info.get("precision", ""), eval_precision=getattr(result, "precision", ""),
+        commits=info.get("commits"))
 
 
 def read(path: str | os.PathLike) -> list[dict[str, Any]]:
@@ -219,7 +226,8 @@ def _records_of_run(client, run) -> list[dict[str, Any]]:
                 commit=tags.get("mdd.commit", ""), normalized=result["normalized"], eval_seed=result.get("seed", 0),
                 train_seconds=train_seconds, eval_seconds=result.get("seconds"), machine=tags.get("mdd.machine", ""),
                 recipe=int(tags["mdd.recipe"]) if tags.get("mdd.recipe", "").isdigit() else None,
-                eval_recipe=result.get("recipe")))
+                eval_recipe=result.get("recipe"), precision=tags.get("mdd.precision", ""),
+                eval_precision=result.get("precision", ""), commits=tags.get("mdd.commits", "").split() or None))
     return out
 
 

@@ -169,7 +169,8 @@ class Measurement:
     variant: str = ""  # settings that differ from the profile's for the task, e.g. "planner.time_embedding=dv"
     recipe: str = ""  # the code's computation version (mdd.provenance.RECIPE); "" when not recorded
     dataset: str = ""  # which data: file name and generator version
-    clean: bool = True  # trained by a clean, named commit (not +dirty, not unknown)
+    clean: bool = True  # trained by clean, named commits only (not +dirty, not unknown)
+    precision: str = ""  # how its networks computed (``precision_of``); "" when not recorded
 
     @property
     def finished(self) -> bool:
@@ -186,7 +187,8 @@ class Measurement:
                    rec["method"], int(rec["seed"]), int(rec["planned_steps"]), scores, rec.get("train_seconds"),
                    variant(rec), recipe_of(rec),
                    f"{rec.get('dataset') or 'unnamed'} gen {rec.get('data_generator_version') or '?'}",
-                   provenance.clean(rec.get("commit", "")))
+                   all(provenance.clean(c) for c in rec.get("commits") or [rec.get("commit", "")]),
+                   precision_of(rec))
 
 
 def recipe_of(rec: dict) -> str:
@@ -196,6 +198,17 @@ def recipe_of(rec: dict) -> str:
     if train is None:
         return ""
     return str(train) if evaluated in (None, train) else f"{train}, evaluated at {evaluated}"
+
+
+def precision_of(rec: dict) -> str:
+    """How a record's networks computed: its training's precision, and its evaluation's where that
+    differs ("bf16, evaluated in fp32"); "" when not recorded. Under "auto" a machine with bf16
+    units (AMX, AVX-512-bf16, most GPUs) computes in bf16 and one without in fp32: different numbers
+    from one config, so they never share a cell."""
+    train, evaluated = rec.get("precision", ""), rec.get("eval_precision", "")
+    if not train:
+        return f"evaluated in {evaluated}" if evaluated else ""
+    return train if evaluated in ("", train) else f"{train}, evaluated in {evaluated}"
 
 
 # What a variant ignores: how a run was executed and logged, its length (a group's own key),
@@ -289,24 +302,24 @@ def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: 
     return Row(method, "measured", cells, note)
 
 
-Key = tuple[str, str, int, str, str]  # profile, data kind, training steps, variant, recipe
+Key = tuple[str, str, int, str, str, str]  # profile, data kind, training steps, variant, recipe, precision
 
 
 def _groups(ms: list[Measurement]) -> dict[Key, list[Measurement]]:
     """Planner runs comparable enough to share a row: same profile, data kind, training length,
-    variant and recipe (the code's computation version). Within a row, a cell pools only runs on
-    one dataset (``_cells``)."""
+    variant, recipe (the code's computation version) and precision. Within a row, a cell pools only
+    runs on one dataset (``_cells``)."""
     out: dict[Key, list[Measurement]] = {}
     for m in ms:
         if m.method == "mdd":
-            out.setdefault((m.profile, m.data, m.steps, m.variant, m.recipe), []).append(m)
+            out.setdefault((m.profile, m.data, m.steps, m.variant, m.recipe, m.precision), []).append(m)
     return out
 
 
 def _bc_row(ms: list[Measurement], key: Key, columns: list[str]) -> Row | None:
     """The BC floor of a planner group: BC runs of the profile's own BC settings on the same data
-    kind, profile and recipe (BC's own steps)."""
-    profile, data, planner_steps, _, recipe = key
+    kind, profile and recipe (BC's own steps; BC computes in fp32 everywhere)."""
+    profile, data, planner_steps, _, recipe, _ = key
     bc = [m for m in ms if m.method == "bc" and m.profile == profile and m.data == data and not m.variant
           and m.recipe == recipe]
     if not bc:
@@ -329,9 +342,9 @@ def _mark_below_bc(rows: list[Row], bc: Row | None) -> None:
 
 
 def _note(key: Key) -> str:
-    profile, data, steps, variant, recipe = key
+    profile, data, steps, variant, recipe, precision = key
     return (f"{data} data, {profile} profile, {steps} steps" + (f", {variant}" if variant else "")
-            + f"; recipe {recipe or 'not recorded'}")
+            + f"; recipe {recipe or 'not recorded'}" + (f"; {precision}" if precision else ""))
 
 
 def _domain_of(task: str) -> str | None:
