@@ -171,11 +171,10 @@ def probe(src: Path, cache: Path, data: Path, home: Path) -> dict:
 
 
 def machine() -> str:
-    try:
-        name = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        name = "unknown CPU"
-    return f"{name}, {os.cpu_count()} cores"
+    sys.path.insert(0, str(REPO))
+    from mdd.provenance import machine as described  # with the CPU's family, model and bf16 units
+
+    return described()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,17 +40,24 @@ def commit() -> str:
 
 @functools.cache
 def machine() -> str:
-    """CPU model and logical core count (and the GPU when torch sees one)."""
+    """CPU model (with its family, model number and bf16 units: a cloud's "AMD EPYC" is a Zen 3
+    without bf16 units or a Zen 4 with them), logical core count, and the GPU when torch sees one."""
     import os
 
-    model = platform.processor() or platform.machine()
+    model, fields = platform.processor() or platform.machine(), {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+            if key.strip() == "flags":
+                break  # the first processor's
     except OSError:
         pass
+    model = fields.get("model name", model)
+    detail = [f"family {fields['cpu family']} model {fields['model']}"] if "cpu family" in fields and "model" in fields else []
+    detail += [f for f in ("amx_bf16", "avx512_bf16") if f in fields.get("flags", "").split()]
+    if detail:
+        model += f" ({', '.join(detail)})"
     text = f"{model}, {os.cpu_count()} cores"
     try:
         import torch
