@@ -32,6 +32,7 @@ from mdd.data.defaults import DatasetRef
 from mdd.errors import ConfigError, MddError
 from mdd.paths import data_dir, default_tracking_uri
 from mdd.schedule import Schedule
+from mdd.sweep import prewarm
 from mdd.sweep.space import ConstraintViolation, SearchSpace
 from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
 from mdd.tasks import domain_tasks
@@ -273,6 +274,9 @@ class RayExecutor:
         self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name, pruner)
         self.idle = list(workers)  # start_workers' actors
+        self.prewarms: list = []  # mdd.sweep.prewarm's results, told once all are in
+        self.barrier: list = []  # those that every worker's first trial waits for
+        self.started: set = set()  # workers that have had their first trial
         self.refs: dict[Any, tuple[TrialSpec, Any, int]] = {}  # in flight: ref -> (spec, its worker, losses so far)
         self.waiting: list[tuple[float, TrialSpec, Any, int]] = []  # lost, to run again at a time
 
@@ -281,8 +285,16 @@ class RayExecutor:
             raise MddError("no idle sweep worker: the driver submitted more trials than --workers")
         self._call(spec, self.idle.pop(), 0)
 
+    def prewarm(self, specs: list) -> None:
+        """Start ``specs`` (mdd.sweep.prewarm.plan) on the workers. Every worker's first trial waits
+        for the training graphs (it needs them at once); the evaluation graphs are needed a rung later."""
+        self.prewarms = [handle.prewarm.remote(spec) for handle, spec in zip(self.idle, specs)]
+        self.barrier = [ref for ref, spec in zip(self.prewarms, specs) if spec is not None and spec.part == "train"]
+
     def _call(self, spec: TrialSpec, handle, losses: int) -> None:
-        self.refs[handle.run.remote(spec, self.reporter)] = (spec, handle, losses)
+        after = self.barrier if id(handle) not in self.started else []
+        self.started.add(id(handle))
+        self.refs[handle.run.remote(spec, self.reporter, *after)] = (spec, handle, losses)
 
     def poll(self):
         now = time.monotonic()
@@ -295,6 +307,15 @@ class RayExecutor:
             return []
         from ray.exceptions import RayTaskError
 
+        if self.prewarms:
+            ready, _ = self.ray.wait(self.prewarms, num_returns=len(self.prewarms), timeout=0)
+            if len(ready) == len(self.prewarms):
+                try:
+                    told = "; ".join(filter(None, self.ray.get(self.prewarms)))
+                except Exception as exc:  # a worker lost while it compiled: its trial is run again
+                    told = f"prewarm lost its worker ({exc.__class__.__name__})"
+                self.echo(f"    {told}")
+                self.prewarms = []
         done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=5.0)
         out = []
         for ref in done:
@@ -353,7 +374,11 @@ class TrialWorker:
         except Exception:  # noqa: BLE001 (see the docstring)
             pass
 
-    def run(self, spec: TrialSpec, reporter_handle) -> TrialResult:
+    def prewarm(self, spec: prewarm.Prewarm | None) -> str:
+        return prewarm.run(spec) if spec is not None else ""
+
+    def run(self, spec: TrialSpec, reporter_handle, *after) -> TrialResult:
+        # ``after``: the prewarms this worker's first trial waits for (Ray resolves them before the call)
         return run_trial(spec, _ActorReporter(reporter_handle))
 
 
@@ -517,6 +542,13 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], workers, study.pruner, echo)
                               if cluster is not None
                               else InProcessExecutor(reporter))
+        if cluster is not None:
+            first = tasks[0]
+            executor.prewarm(prewarm.plan(
+                opts.workers, len(cluster.nodes()), device, profile_cfg, task=first.name,
+                dataset=datasets[first.name], profile=space.profile, schedule=str(refs["DV"]),
+                overrides=overrides, episodes=(space.rung_episodes or profile_cfg.eval.rung_episodes) if space.rungs > 1
+                else (space.episodes or profile_cfg.eval.episodes)))
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
         try:
             _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, echo,

@@ -1,0 +1,104 @@
+"""A cold sweep's workers split the first compilation; what one compiles, the others' trials load."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from mdd.config import resolve
+from mdd.planner import MCSSPlanner, padded_size
+from mdd.sweep import prewarm
+from test_sweep import ensure
+
+COMPILED = {"train.compile": True, "plan.compile": True, "plan.autotune": False, "train.steps": 5}
+
+
+def _spec(**kw):
+    from mdd.tasks import get_task
+
+    task = get_task("maze2d-umaze")
+    return dict(task=task.name, dataset=ensure(task), profile="smoke", schedule="15x31", episodes=3,
+                overrides=dict(COMPILED), **kw)
+
+
+def test_prewarm_is_planned_only_where_workers_share_what_it_compiles():
+    cfg = resolve("smoke", {}, COMPILED)
+    spec = dict(task="maze2d-umaze", dataset=None, profile="smoke", schedule="15x31", episodes=3)
+    parts = prewarm.plan(3, 1, "cpu", cfg, **spec)
+    assert [p and p.part for p in parts] == ["train", "evaluate", None]
+    assert prewarm.plan(1, 1, "cpu", cfg, **spec) == []  # one worker compiles everything itself anyway
+    assert prewarm.plan(2, 2, "cpu", cfg, **spec) == []  # two nodes: two caches
+    assert prewarm.plan(2, 1, "cuda", cfg, **spec) == []
+    frozen = resolve("smoke", {}, {**COMPILED, "plan.freeze": "on"})  # graphs that hold one trial's weights
+    assert prewarm.plan(2, 1, "cpu", frozen, **spec) == []
+    assert prewarm.plan(2, 1, "cpu", resolve("smoke", {}, {}), **spec) == []  # nothing compiled
+
+
+def test_batch_sizes_are_every_size_a_shrinking_evaluation_plans_in():
+    assert prewarm.batch_sizes(10, 5) == [5, 3, 2, 1]
+    assert prewarm.batch_sizes(2, 20) == [2, 1]
+    assert prewarm.batch_sizes(50, 50) == [50, 25, 13, 7, 4, 2, 1]
+    for num_envs, episodes in ((10, 5), (20, 20), (50, 50), (4, 1)):
+        largest = min(num_envs, episodes)
+        met = {padded_size(running, largest) for running in range(largest, 0, -1)}
+        assert set(prewarm.batch_sizes(num_envs, episodes)) == met
+
+
+def test_a_prewarm_that_fails_only_says_so(monkeypatch):
+    def broken(*a, **k):
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(MCSSPlanner, "__call__", broken)
+    line = prewarm.run(prewarm.Prewarm(part="evaluate", **_spec()))
+    assert line.startswith("prewarm evaluate failed after") and "RuntimeError: no compiler" in line
+
+
+CHILD = r"""
+import json, sys
+import numpy as np, torch
+from torch._dynamo.utils import counters
+from mdd.data.defaults import DatasetRef
+from mdd.sweep import prewarm
+
+spec = json.loads(sys.argv[1])
+spec["dataset"] = DatasetRef(**spec["dataset"])
+if sys.argv[2] == "prewarm":
+    for part in prewarm.PARTS:
+        print(prewarm.run(prewarm.Prewarm(part=part, **spec)), file=sys.stderr)
+else:  # what a trial does: train a few steps, then evaluate from its checkpoint
+    from pathlib import Path
+    from mdd.config import resolve
+    from mdd.evaluate import evaluate
+    from mdd.schedule import Schedule
+    from mdd.tasks import get_task
+    from mdd.train import train
+    task = get_task(spec["task"])
+    cfg = resolve(spec["profile"], task.overrides_for(spec["profile"]), spec["overrides"])
+    run = Path(sys.argv[3])
+    train(task, Schedule.parse("5x10,20x21"), cfg, spec["dataset"].open(task), run, progress=False, track=False)
+    evaluate(run, spec["episodes"], progress=False, track=False)
+print(json.dumps({k: dict(v) for k, v in counters.items() if k in ("inductor", "aot_autograd")}))
+"""
+
+
+@pytest.mark.slow
+def test_what_the_prewarms_compile_serves_a_trial_of_another_schedule(tmp_path):
+    """The premise: a trial of any schedule finds every graph it needs in the cache the prewarms filled."""
+    spec = _spec()
+    spec["dataset"] = spec["dataset"].__dict__
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor"), "OMP_NUM_THREADS": "1",
+           "PYTHONWARNINGS": "ignore"}
+
+    def child(*args):
+        out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(spec), *args], capture_output=True,
+                             text=True, env=env, timeout=1200)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+
+    filled, told = child("prewarm")
+    assert "failed" not in told and filled["inductor"].get("fxgraph_cache_miss", 0) > 0
+    served, _ = child("trial", str(tmp_path / "run"))
+    assert served["inductor"].get("fxgraph_cache_miss", 0) == 0, served  # nothing compiled again
+    assert served["inductor"]["fxgraph_cache_hit"] > 0 and served["aot_autograd"]["autograd_cache_hit"] > 0
