@@ -102,3 +102,17 @@ def test_what_the_prewarms_compile_serves_a_trial_of_another_schedule(tmp_path):
     served, _ = child("trial", str(tmp_path / "run"))
     assert served["inductor"].get("fxgraph_cache_miss", 0) == 0, served  # nothing compiled again
     assert served["inductor"]["fxgraph_cache_hit"] > 0 and served["aot_autograd"]["autograd_cache_hit"] > 0
+
+
+def test_a_local_cpu_sweep_builds_the_kernels_while_ray_starts(monkeypatch):
+    import threading
+
+    from mdd import kernels
+    from mdd.sweep import runner
+
+    built = threading.Event()
+    monkeypatch.setattr(kernels, "prepare", lambda: built.set())
+    runner._start_kernel_build(resolve("smoke", {}, {}))  # nothing compiled: nothing to build
+    assert not built.wait(0.5)
+    runner._start_kernel_build(resolve("smoke", {}, {**COMPILED, "train.device": "cpu"}))
+    assert built.wait(10)

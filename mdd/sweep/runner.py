@@ -487,6 +487,8 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         raise ConfigError("--trials, --workers and --seeds must be >= 1")
     profile_cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **opts.overrides})
     cpus = max(1, profile_cfg.train.threads)
+    if opts.use_ray and not (opts.address or os.environ.get("RAY_ADDRESS")):
+        _start_kernel_build(profile_cfg)
     cluster = RayCluster(opts.address, max(opts.workers * cpus, os.cpu_count() or 1), cpus) if opts.use_ray else None
     try:
         if cluster is not None:
@@ -496,6 +498,26 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
     finally:
         if cluster is not None:
             cluster.shutdown()
+
+
+def _start_kernel_build(cfg) -> None:
+    """On a local cluster of CPU workers, build mdd's CPU kernels (cold: about 35 s on 2 cores) in
+    this process while Ray and the workers start; each worker's warm-up then waits on the build's
+    lock and loads the result instead of starting the build itself."""
+    import threading
+
+    if devices.resolve(cfg.train.device) != "cpu" or not (cfg.train.compile or cfg.plan.compile):
+        return
+
+    def build():
+        try:
+            from mdd import kernels
+
+            kernels.prepare()
+        except Exception:  # noqa: BLE001 (the workers build, or report, it themselves)
+            pass
+
+    threading.Thread(target=build, name="mdd-kernel-build", daemon=True).start()
 
 
 def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, gpus) -> optuna.Study:
