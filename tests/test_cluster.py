@@ -255,6 +255,7 @@ def _executor(lose: int, lines: list):
     ex = object.__new__(runner.RayExecutor)
     ex.ray, ex.echo, ex.reporter = _FakeRay(lose), lines.append, "reporter"
     ex.idle, ex.refs, ex.waiting = [_FakeWorker(ex.ray, "worker-a")], {}, []
+    ex.prewarms, ex.barrier, ex.started = [], [], set()
     return ex
 
 

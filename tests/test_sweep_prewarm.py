@@ -116,3 +116,34 @@ def test_a_local_cpu_sweep_builds_the_kernels_while_ray_starts(monkeypatch):
     assert not built.wait(0.5)
     runner._start_kernel_build(resolve("smoke", {}, {**COMPILED, "train.device": "cpu"}))
     assert built.wait(10)
+
+
+def test_every_workers_first_trial_waits_for_the_training_prewarm_and_no_later_call_does():
+    from mdd.sweep import runner
+
+    calls = []
+
+    class Method:
+        def __init__(self, worker, name):
+            self.worker, self.name = worker, name
+
+        def remote(self, *args):
+            calls.append((self.worker, self.name, args[2:] if self.name == "run" else args[0].part))
+            return f"{self.worker}.{self.name}"
+
+    class Worker:
+        def __init__(self, name):
+            self.prewarm, self.run = Method(name, "prewarm"), Method(name, "run")
+
+    ex = object.__new__(runner.RayExecutor)  # its Ray calls faked, as in test_cluster
+    ex.idle, ex.refs, ex.waiting, ex.reporter = [Worker("a"), Worker("b")], {}, [], "reporter"
+    ex.started = set()
+    spec = _spec()
+    ex.prewarm([prewarm.Prewarm(part=part, **spec) for part in prewarm.PARTS])
+    assert calls == [("a", "prewarm", "train"), ("b", "prewarm", "evaluate")]
+    trial = runner.TrialSpec(number=0, schedule="15x31", tasks=[], datasets={}, profile="smoke")
+    ex.submit(trial)
+    ex.submit(trial)
+    assert calls[2:] == [("b", "run", ("a.prewarm",)), ("a", "run", ("a.prewarm",))]
+    ex._call(trial, ex.refs.pop("a.run")[1], 0)  # the worker's next trial
+    assert calls[4] == ("a", "run", ())
