@@ -5,8 +5,9 @@ widths, not the jumps): the training iteration's forward and backward, and the p
 evaluation graphs at each batch size an evaluation meets. With cold caches, every worker's first
 trial compiled all of them, the workers side by side, each on its own core, in about 2.5 minutes
 (quick profile). Here, before the first trials, one worker compiles the training graphs and another
-the evaluation graphs, into inductor's on-disk cache that every process of the node reads; the
-first trials start once both are done (``RayExecutor``'s barrier) and load what they did not compile.
+the evaluation graphs, into inductor's on-disk cache that every process of the node reads; every
+first trial waits for the training graphs (``RayExecutor``'s barrier: it needs them at once, the
+evaluation graphs a rung later) and loads what its worker did not compile.
 
 It is worth this only where the graphs can be shared: workers on one node (one cache), evaluation
 graphs that take the weights as inputs (frozen ones hold a trial's weights), compiled on the CPU
@@ -41,9 +42,8 @@ def plan(workers: int, nodes: int, device: str, cfg, **spec) -> list[Prewarm | N
     """One entry per worker (None: nothing to compile first), or [] where splitting cannot help."""
     from mdd.planner import frozen_graphs
 
-    if workers < 2 or nodes != 1 or device != "cpu" or not (cfg.train.compile and cfg.plan.compile):
-        return []
-    if frozen_graphs(cfg.plan):
+    compiled = cfg.train.compile and cfg.plan.compile
+    if workers < 2 or nodes != 1 or device != "cpu" or not compiled or frozen_graphs(cfg.plan):
         return []
     return [Prewarm(part=PARTS[i], **spec) if i < len(PARTS) else None for i in range(workers)]
 
@@ -94,7 +94,8 @@ def _compile(spec: Prewarm) -> None:
     normalizer = Normalizer(torch.zeros(state_dim), torch.ones(state_dim), 0.0, 1.0)
     planner = MCSSPlanner(agent, normalizer, task.rebase_dims, 0, cfg.train.device,
                           state_dims=task.state_dims(cfg.data.state))
-    obs = np.asarray(dataset.observations[: max(batch_sizes(cfg.plan.num_envs, spec.episodes))], np.float32)
-    for size in batch_sizes(cfg.plan.num_envs, spec.episodes):
+    sizes = batch_sizes(cfg.plan.num_envs, spec.episodes)  # largest first
+    obs = np.asarray(dataset.observations[: sizes[0]], np.float32)
+    for size in sizes:
         planner(obs[:size])
     planner.close()
