@@ -123,7 +123,7 @@ class Compiled:
         self.module = module
         self.gemm = "mkl"  # inductor's own packing; frozen CPU graphs take ``gemm`` (mdd.cpu_gemm)
         self.compiled: Callable | None = None
-        self.config: dict = {}  # inductor options patched around each call
+        self.config: dict = {}  # inductor options patched around each call (frozen graphs only)
         self.options: dict = {}  # inductor options given to torch.compile
         self.mode: str | None = None
         kind = torch.device(device).type
@@ -133,9 +133,11 @@ class Compiled:
                 # networks never change. With frozen weights inductor's own CPU GEMM templates
                 # (AMX/AVX-512 micro-kernels, bias and activations fused in) can be autotuned
                 # against oneDNN: about 15% off a DiT forward here, for a minute or more of extra cold compiling.
-                # Compilation happens at the first call, and an inference graph has no backward, so
-                # these are patched around the calls. Autotuning benchmarks every GEMM's candidates once
-                # per shape (cached on disk): ``autotune=False`` keeps freezing and skips that.
+                # Inductor freezes only under its global config (given to torch.compile as an option,
+                # it builds an unfrozen graph), so these are patched around the calls: compilation
+                # happens at a call, and an inference graph has no backward. Autotuning benchmarks
+                # every GEMM's candidates once per shape (cached on disk): ``autotune=False`` keeps
+                # freezing and skips that.
                 self.config = {"freezing": True, **cpu_wrapper()}
                 if cpu_gemm.install():  # with autotuning, inductor's autotuner picks among its own choices
                     self.gemm = "mkl" if gemm == "timed" and autotune else gemm
@@ -143,12 +145,12 @@ class Compiled:
                     self.config.update({"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN",
                                         "max_autotune_report_choices_stats": False})
                     _quiet_autotune()
-            elif inference and kind == "cpu":
-                self.config = cpu_wrapper()  # patched around the calls, as above
             elif kind == "cpu":
-                # Training graphs get the C++ wrapper as a compile option (their backward compiles at
-                # the first backward call, outside any patch around the forward): about 3% off a
-                # cpu-profile iteration (A/B in one process, 1 thread), none at the paper's.
+                # Other CPU graphs get the C++ wrapper as a compile option: a training graph's
+                # backward compiles at the first backward call, outside any patch around the
+                # forward (about 3% off a cpu-profile iteration, A/B in one process, 1 thread, none
+                # at the paper's), and an unfrozen inference graph skips the patch's cost at every
+                # call (about 1 ms of a 27-35 ms decision of bench_sweep's short preset, 16 graphs).
                 self.options = cpu_wrapper()
             if kind == "cpu":
                 kernels.prepare()  # before tracing: the build must not happen inside dynamo

@@ -129,7 +129,8 @@ def test_cpu_graphs_build_their_cpp_wrapper_in_two_parts():
 def test_an_unfrozen_inference_graph_with_the_cpp_wrapper_matches_eager():
     model = _tiny_planner().eval()
     fn = accel.Compiled(model, enabled=True, device="cpu", inference=True, autotune=False, freeze=False)
-    assert fn.config == accel.cpu_wrapper() and not fn.frozen
+    # as compile options, not a config patch around every call (that costs about 1 ms a decision)
+    assert fn.options == accel.cpu_wrapper() and not fn.config and not fn.frozen
     x, t = torch.randn(4, 6, 3), torch.rand(4)
     with torch.no_grad():
         torch.testing.assert_close(fn(x, t), model(x, t), atol=1e-5, rtol=1e-4)
