@@ -452,6 +452,22 @@ def test_a_learning_curve_never_joins_two_runs_evaluated_at_other_steps():
     assert "2 runs of 5000 steps evaluated at 2000/5000" in joined.label
 
 
+def test_a_learning_curves_bc_level_never_pools_two_recipes():
+    from mdd.report import learning
+
+    def rec(run, steps, mean, seed, method="mdd", recipe=3):
+        r = _record(run, mean)
+        r.update(id=f"{run}@{steps}", steps=steps, planned_steps=5000, seed=seed, method=method, recipe=recipe)
+        return r
+
+    bc = [rec(f"bc{i}", 5000, mean, i, "bc", recipe) for i, (mean, recipe) in enumerate([(10.0, 2), (30.0, 3), (50.0, 3)])]
+    ms = tables.measurements([rec("a", 1000, 10.0, 0), rec("a", 5000, 30.0, 0), *bc], finished_only=False)
+    levels = learning.curves(ms)["maze2d-umaze"].bc
+    by_recipe = {k.rsplit("recipe ", 1)[1]: c for k, c in levels.items()}
+    assert sorted(by_recipe) == ["2", "3"]  # one BC level per recipe, none pooled over both
+    assert by_recipe["2"].mean == 11.0 and by_recipe["3"].mean == 41.0 and by_recipe["3"].seeds == 2
+
+
 def test_tables_from_a_store_never_overwrite_the_committed_reports_by_default(store, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "reports").mkdir()

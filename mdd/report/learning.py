@@ -30,7 +30,7 @@ class Series:
 class Curve:
     task: str
     series: list[Series] = field(default_factory=list)
-    bc: dict[str, Cell] = field(default_factory=dict)  # "profile / data" -> BC's pooled cell
+    bc: dict[str, Cell] = field(default_factory=dict)  # "profile, data, recipe" -> BC's pooled cell
 
 
 def _series_label(m: Measurement, runs: int, steps) -> str:
@@ -85,8 +85,9 @@ def curves(ms: list[Measurement]) -> dict[str, Curve]:
         for profile, data in sorted({(m.profile, m.data) for m in planner}):
             bc = [m for m in ms if m.task == task and m.method == "bc" and m.finished
                   and m.profile == profile and m.data == data and not m.variant]
-            if bc:
-                curve.bc[f"{profile} profile, {data} data"] = pool(bc)
+            for recipe in sorted({m.recipe for m in bc}):  # never one level pooled over code versions
+                curve.bc[f"{profile} profile, {data} data, recipe {recipe or 'not recorded'}"] = pool(
+                    [m for m in bc if m.recipe == recipe])
         out[task] = curve
     return out
 
