@@ -177,7 +177,7 @@ def test_report_command_writes_tables_and_figures(store, tmp_path, capsys):
     curve = (out / "learning-maze2d-umaze.md").read_text()
     assert "| 5x31, cpu profile, generated data, 1 run of 100 steps evaluated at 50/100, recipe 2 | 50 | 40.0" in curve
     assert "| 100 | 60.0" in curve
-    assert "| BC, cpu profile, generated data | — | 88.0" in curve
+    assert "| BC, cpu profile, generated data, recipe 2 | — | 88.0" in curve
     assert "| 15x31, cpu profile, generated data, 1 run of 100 steps evaluated at 100, recipe 2 | 100 | 90.0" in curve  # a point
     assert "17x31" not in curve  # other schedules' single finished runs are table cells only
     assert not [n for n in names if n.startswith(".partial")]
@@ -186,6 +186,28 @@ def test_report_command_writes_tables_and_figures(store, tmp_path, capsys):
     rows = list(csv.DictReader(open(out / "table1.csv")))
     dv = next(r for r in rows if r["method"] == "DV" and "100 steps" in r["note"])
     assert float(dv["maze2d-umaze"]) == 90.0 and dv["maze2d-umaze run_ids"] == store[1]["umaze-dv"]
+
+
+def test_a_domains_score_figure_shows_the_dv_group_that_covers_the_most_tasks(tmp_path, monkeypatch):
+    """Not the first DV row's: an older recipe measured on one maze must not hide the newer rows on two."""
+    from mdd.report import build, figures
+
+    def rec(run, task, mean, recipe, schedule="15x31"):
+        return {**_record(run, mean, recipe=recipe, schedule=schedule), "task": task}
+
+    records = [rec("old", "maze2d-medium", 40.0, 2),
+               *(rec(f"{t}-{s}", t, m, 3, schedule=s) for t in ("maze2d-umaze", "maze2d-large")
+                 for s, m in (("15x31", 50.0), ("5x10,20x21", 60.0)))]
+    for r in records:
+        r["id"] = f"{r['id'].split('@')[0]}-{r['task']}@100"
+    ms = tables.measurements(records)
+    titles = []
+    monkeypatch.setattr(figures, "score_intervals", lambda scores, path, title, **kw: titles.append((title, sorted(scores))) or [])
+    monkeypatch.setattr(figures, "schedule_diagram", lambda *a, **kw: [])
+    build._figures(ms, tables.build_table1(ms), tables.build_table2(ms), tmp_path, [])
+    title, rows = next(t for t in titles if t[0].startswith("maze2d"))
+    assert "maze2d-large" in title and "maze2d-umaze" in title and "maze2d-medium" not in title
+    assert any(r.startswith("MDD") for r in rows) and all("recipe 3" in r for r in rows)
 
 
 def test_score_figure_with_bootstrap_intervals(tmp_path):
