@@ -68,8 +68,8 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
                 schedules["best measured"] = row.schedules[domain]
         # The bootstrap needs the same tasks in every row: those of the DV row that covers the most
         # of the domain's tasks, the later (newer) of equals (else the first row).
-        dv_rows = [(sum(bool(r.cells.get(n)) for n in names), i, r) for i, r in enumerate(rows) if r.method == "DV"]
-        base = max(dv_rows, key=lambda x: x[:2])[2] if dv_rows else (rows[0] if rows else None)
+        dv_rows = reversed([r for r in rows if r.method == "DV"])  # max keeps the first of equals
+        base = max(dv_rows, key=lambda r: sum(bool(r.cells.get(n)) for n in names), default=rows[0] if rows else None)
         common = [n for n in names if base is not None and base.cells.get(n)]
         kept = [r for r in rows if common and all(r.cells.get(n) for n in common)]
         # Seeds are the bootstrap's runs when every row has two or more per task, else episodes are.
