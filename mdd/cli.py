@@ -388,7 +388,10 @@ def report_main(argv: list[str] | None = None) -> int:
                           "committed reports/ are rebuilt only from the committed ledger unless --out says so)")
     tab.add_argument("--store", default=None, help="MLflow tracking URI (default: MLFLOW_TRACKING_URI, else the project's)")
     tab.add_argument("--sweep", type=Path, action="append", default=None,
-                     help="sweep folder whose Optuna study to plot (repeatable; default: runs/sweeps/*)")
+                     help="a sweep folder, or the snapshot a report wrote of one (sweep-NAME.json): its best schedules "
+                          "against DV and the hand-picked ones at seeds it never trained, and its figures (repeatable; "
+                          "default: runs/sweeps/*, and the snapshots in --out of sweeps not there)")
+    tab.add_argument("--top", type=int, default=3, help="a sweep's best schedules in its table (default 3)")
     tab.add_argument("--ledger", type=Path, default=None,
                      help="read a results ledger (e.g. reports/runs.jsonl) instead of the MLflow store")
     tab.add_argument("--no-figures", action="store_true", help="tables and CSVs only")
@@ -398,12 +401,17 @@ def report_main(argv: list[str] | None = None) -> int:
                      help="ledger file (default: reports/runs.jsonl)")
     abl = sub.add_parser("ablations", help="train and evaluate the runs Tables 1 and 2 still lack, seed by seed")
     abl.add_argument("--domain", required=True, help=f"the domain whose table runs to complete: {_domains()}")
-    abl.add_argument("--profile", default="cpu", choices=_profiles(), help="named settings (mdd/config.py)")
+    abl.add_argument("--profile", default=None, choices=_profiles(),
+                     help="named settings (mdd/config.py; default: cpu, with --sweep the sweep's)")
     abl.add_argument("--tasks", default=None, help="comma-separated tasks of the domain (default: all of them)")
     abl.add_argument("--seeds", type=int, default=1,
                      help="training seeds per run, train.seed FIRST..FIRST+N-1 (default 1)")
-    abl.add_argument("--first-seed", type=int, default=0, metavar="FIRST",
-                     help="the first training seed (default 0; e.g. 1 for seeds a sweep, which trains seed 0, never used)")
+    abl.add_argument("--first-seed", type=int, default=None, metavar="FIRST",
+                     help="the first training seed (default 0; with --sweep, the first seed the sweep never trained)")
+    abl.add_argument("--sweep", type=Path, default=None, metavar="DIR",
+                     help="re-measure a sweep: its best --top schedules, DV's and --schedule's on the sweep's tasks, "
+                          "profile and overrides (--set adds to them), at seeds it never trained")
+    abl.add_argument("--top", type=int, default=3, help="with --sweep: how many of its best schedules (default 3)")
     abl.add_argument("--schedule", action="append", default=[],
                      help="a schedule to run beside DV's, the paper's and the DV-J ablations (repeatable; e.g. "
                           "Table 1's MDD row where the paper states none)")
@@ -439,8 +447,10 @@ def report_main(argv: list[str] | None = None) -> int:
         if args.ledger is not None and args.store is not None:
             raise MddError("--ledger and --store are two sources: give one")
         out = args.out or (Path("reports") if args.ledger is not None else Path("runs") / "report")
+        if args.top < 1:
+            raise MddError(f"--top {args.top}: show at least 1 schedule")
         markdown, paths = build(out, args.store, args.sweep, with_figures=not args.no_figures,
-                                ledger_path=args.ledger)
+                                ledger_path=args.ledger, top=args.top)
         print(markdown)
         print(f"wrote {len(paths)} files under {out}/: " + ", ".join(p.name for p in paths))
         return 0
@@ -455,15 +465,39 @@ def report_main(argv: list[str] | None = None) -> int:
         from mdd.train import train
 
         names = [t.name for t in domain_tasks(args.domain)]  # unknown domain: one line
-        tasks = names if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
+        swept = None
+        if args.sweep is not None:
+            from mdd.report import sweeps
+
+            swept = sweeps.load(args.sweep)
+            if swept.domain != args.domain:
+                raise MddError(f"--sweep {args.sweep} is a {swept.domain} sweep, not {args.domain}")
+            if args.top < 1 or not swept.top(args.top):
+                raise MddError(f"--sweep {args.sweep} has no finished trial to re-measure" if args.top >= 1
+                               else f"--top {args.top}: re-measure at least 1 schedule")
+        tasks = (swept.tasks if swept and args.tasks is None else names if args.tasks is None
+                 else [t.strip() for t in args.tasks.split(",") if t.strip()])
         if not tasks or set(tasks) - set(names):
             raise MddError(f"--tasks {args.tasks!r}: choose among {', '.join(names)}")
         if args.seeds < 1 or (args.episodes is not None and args.episodes < 1):
             raise MddError("--seeds and --episodes must be at least 1")
-        if args.first_seed < 0:
-            raise MddError(f"--first-seed {args.first_seed}: a training seed is 0 or more")
-        schedules = table_schedules(args.domain, tuple(str(get_task(tasks[0]).validate_schedule(s))
-                                                       for s in args.schedule))
+        args.profile = args.profile or (swept.profile if swept else "cpu")
+        first_seed = args.first_seed if args.first_seed is not None else (swept.seeds if swept else 0)
+        if first_seed < 0:
+            raise MddError(f"--first-seed {first_seed}: a training seed is 0 or more")
+        if swept and first_seed < swept.seeds:
+            used = "seed 0" if swept.seeds == 1 else f"seeds 0-{swept.seeds - 1}"
+            raise MddError(f"--first-seed {first_seed}: the sweep trained {used}, which chose its best; "
+                           f"re-measure at seed {swept.seeds} or later")
+        extra = tuple(str(get_task(tasks[0]).validate_schedule(s)) for s in args.schedule)
+        if swept:
+            found = tuple(r["schedule"] for r in swept.top(args.top))
+            schedules = list(dict.fromkeys([str(get_task(tasks[0]).dv_schedule), *extra, *found]))
+            if args.profile not in (None, swept.profile):
+                raise MddError(f"--profile {args.profile}: the sweep trained the {swept.profile} profile; "
+                               "re-measure it on that one")
+        else:
+            schedules = table_schedules(args.domain, extra)
         bc = args.bc or "bc" in args.only
         if args.only:
             unknown = set(args.only) - set(schedules) - {"bc"}
@@ -471,7 +505,7 @@ def report_main(argv: list[str] | None = None) -> int:
                 raise MddError(f"--only {', '.join(sorted(unknown))}: not among the table's schedules "
                                f"({', '.join(schedules)}, bc); add one with --schedule")
             schedules = [s for s in schedules if s in args.only]
-        overrides = parse_set_args(args.set)
+        overrides = {**(swept.overrides if swept else {}), **parse_set_args(args.set)}
         if _device(args.device) is not None:
             overrides["train.device"] = args.device
 
@@ -498,7 +532,7 @@ def report_main(argv: list[str] | None = None) -> int:
                 have = measured_runs(store_uri(None))
             except MddError:
                 have = []  # no store yet: everything is missing
-        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        seeds = range(first_seed, first_seed + args.seeds)
         todo = missing_runs(have, tasks, schedules, seeds, bc, wanted)
         for run in todo:
             print(f"missing: {run.name} ({args.profile})")

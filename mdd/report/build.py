@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 
 from mdd.errors import MddError
-from mdd.report import figures, learning, tables
+from mdd.report import figures, learning, sweeps, tables
 from mdd.tasks import domain_tasks
 
 SUFFIXES = (".md", ".tex", ".csv")
@@ -40,7 +40,7 @@ def _write_table(table: tables.Table, stem: Path) -> list[Path]:
 
 
 def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str, tables.Table], work: Path,
-             sweeps: list[Path]) -> list[Path]:
+             sweep_dirs: list[Path]) -> list[Path]:
     out: list[Path] = []
     by_id = {m.run_id: m for m in measured}
 
@@ -91,12 +91,47 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
         out += figures.schedule_diagram(schedules, work / f"schedules-{domain}", title=f"{domain} schedules")
     import optuna
 
-    for sweep in sweeps:
+    for sweep in sweep_dirs:
+        if not (sweep / "study.db").exists():
+            continue  # a snapshot: its optimization history needs the study itself
         storage = f"sqlite:///{sweep / 'study.db'}"
         for summary in optuna.get_all_study_summaries(storage):
             study = optuna.load_study(study_name=summary.study_name, storage=storage)
             out += figures.sweep_figures(study, work / f"sweep-{sweep.name}")
     return out
+
+
+def _sweep_reports(results: list[sweeps.SweepResult], measured: list[tables.Measurement], work: Path,
+                   with_figures: bool, top: int = 3) -> tuple[list[str], list[Path]]:
+    """Each sweep's comparison table (Markdown, LaTeX, CSV), its snapshot, and its two figures."""
+    markdown, out = [], []
+    for result in results:
+        stem = work / f"sweep-{result.name}"
+        t = sweeps.table(result, measured, top)
+        text = sweeps.to_markdown(result, t, top)
+        markdown.append(text)
+        out += _write_table(t, stem)
+        stem.with_suffix(".md").write_text(text)
+        snap = work / f"sweep-{result.name}.json"
+        snap.write_text(sweeps.snapshot(result))
+        out.append(snap)
+        if with_figures:
+            out += figures.schedule_diagram(sweeps.schedules_shown(result, t, top), work / f"sweep-{result.name}-schedules",
+                                            title=f"sweep {result.name}: its best {top} beside DV and the hand-picked")
+            rows = sweeps.figure_rows(t, measured)
+            if rows:
+                out += figures.score_intervals(rows, work / f"sweep-{result.name}-scores",
+                                               f"sweep {result.name} ({', '.join(result.tasks)}; runs = training seeds "
+                                               f"the sweep never used)")
+    return markdown, out
+
+
+def default_sweeps(out_dir: Path) -> list[Path]:
+    """The sweeps under runs/sweeps/, and the snapshots in ``out_dir`` of sweeps not there."""
+    folders = sorted(p.parent for p in Path("runs/sweeps").glob("*/study.db"))
+    names = {p.resolve().name for p in folders}
+    snaps = sorted(p for p in out_dir.glob("sweep-*.json") if p.stem[len("sweep-"):] not in names)
+    return folders + snaps
 
 
 def load_records(store: str | None = None, ledger_path: Path | None = None) -> tuple[list[dict], dict]:
@@ -118,19 +153,17 @@ def load_records(store: str | None = None, ledger_path: Path | None = None) -> t
     return records, source
 
 
-def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = None,
-          with_figures: bool = True, ledger_path: Path | None = None) -> tuple[str, list[Path]]:
+def build(out_dir: Path, store: str | None = None, sweep_paths: list[Path] | None = None,
+          with_figures: bool = True, ledger_path: Path | None = None, top: int = 3) -> tuple[str, list[Path]]:
     """Write every table and figure under ``out_dir``; returns the Markdown and the paths written."""
     records, source = load_records(store, ledger_path)
     every = tables.measurements(records, finished_only=False)
     measured = [m for m in every if m.finished]
     t1 = tables.build_table1(measured)
     t2 = tables.build_table2(measured)
-    if sweeps is None:
-        sweeps = sorted(p.parent for p in Path("runs/sweeps").glob("*/study.db"))
-    for sweep in sweeps:  # checked before any work, so a typo costs nothing
-        if not (sweep / "study.db").exists():
-            raise MddError(f"{sweep} holds no sweep (no study.db)")
+    if sweep_paths is None:
+        sweep_paths = default_sweeps(out_dir)
+    results = [sweeps.load(p) for p in sweep_paths]  # read before any work, so a typo costs nothing
     out_dir.mkdir(parents=True, exist_ok=True)
     # Everything is made in a scratch folder beside the output, then moved in: no half-written report.
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".partial-") as tmp:
@@ -141,8 +174,10 @@ def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = N
         curves = learning.curves(every)
         for task, curve in curves.items():
             made += _write_learning(curve, work / f"learning-{task}")
+        sweep_markdown, sweep_files = _sweep_reports(results, measured, work, with_figures, top)
+        made += sweep_files
         if with_figures:
-            made += _figures(measured, t1, t2, work, sweeps)
+            made += _figures(measured, t1, t2, work, [p for p in sweep_paths if p.is_dir()])
             for task, curve in curves.items():
                 made += figures.learning_figure(curve, work / f"learning-{task}")
         (work / "sources.json").write_text(json.dumps(
@@ -154,5 +189,5 @@ def build(out_dir: Path, store: str | None = None, sweeps: list[Path] | None = N
             shutil.move(str(path), dest)
             final.append(dest)
     markdown = "\n".join([tables.to_markdown(t1), *[tables.to_markdown(t) for t in t2.values()],
-                          *[learning.to_markdown(c) for c in curves.values()]])
+                          *[learning.to_markdown(c) for c in curves.values()], *sweep_markdown])
     return markdown, final
