@@ -23,7 +23,7 @@ def _se(scores):
 
 
 def _log_run(tmp_path, task, schedule, mean, episodes, steps=100, profile="cpu", generator="mdd.tasks.x",
-             method="mdd", planned=None):
+             method="mdd", planned=None, tags=None):
     """A training run as mdd-train + mdd-eval leave it in the store; returns its ledger id (run@step)."""
     from mdd.config import resolve
     from mdd.tasks import get_task
@@ -34,7 +34,7 @@ def _log_run(tmp_path, task, schedule, mean, episodes, steps=100, profile="cpu",
     with tracking.run(f"mdd/{task}", params=params,
                       tags={"mdd.task": task, "mdd.schedule": schedule, "mdd.profile": profile,
                             "mdd.dataset_generator": generator, "mdd.method": method,
-                            "mdd.commit": "0123456789ab", "mdd.recipe": "2"}) as run:
+                            "mdd.commit": "0123456789ab", "mdd.recipe": "2", **(tags or {})}) as run:
         pass
     scores = _scores(mean, episodes)
     path = tmp_path / f"{run.run_id}" / "eval.json"

@@ -143,3 +143,20 @@ def test_ablations_re_measure_a_sweeps_best_at_fresh_seeds(tmp_path, capsys, mon
     assert "the sweep trained the cpu profile" in one_line_error(capsys, report_main([*base, "--profile", "quick"]))
     assert "not a sweep snapshot" in one_line_error(capsys, report_main([*base[:4], str(ledger), *base[5:]]))
     assert "holds no sweep" in one_line_error(capsys, report_main([*base[:4], str(tmp_path), *base[5:]]))
+
+
+def test_a_sweeps_trial_runs_stay_out_of_the_tables(tmp_path, monkeypatch):
+    """A store holding a sweep: its trials' runs (tag mdd.trial) are exported, marked, and never pooled."""
+    from mdd.report import ledger
+
+    from test_report import _log_run
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'store.db'}")
+    plain = _log_run(tmp_path, "maze2d-umaze", "15x31", 50.0, 4)
+    trial = _log_run(tmp_path, "maze2d-umaze", "15x31", 90.0, 4, tags={"mdd.trial": "3"})
+    records = {r["id"]: r for r in ledger.from_store(f"sqlite:///{tmp_path / 'store.db'}")}
+    assert records[trial]["sweep_trial"] == 3 and records[plain]["sweep_trial"] is None
+    ms = tables.measurements(list(records.values()))
+    assert [m.run_id for m in ms] == [plain]
+    dv = next(r for r in tables.build_table1(ms).rows if r.method == "DV" and r.source == "measured")
+    assert dv.cells["maze2d-umaze"].mean == pytest.approx(50.0) and dv.cells["maze2d-umaze"].seeds == 1

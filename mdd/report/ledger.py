@@ -51,7 +51,7 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
             dataset: str, generator: str, generator_version: str, dataset_steps: int | None, commit: str,
             normalized: list[float], eval_seed: int, train_seconds: float | None, eval_seconds: float | None,
             machine: str, recipe: int | None, eval_recipe: int | None, precision: str = "",
-            eval_precision: str = "", commits: list[str] | None = None) -> dict[str, Any]:
+            eval_precision: str = "", commits: list[str] | None = None, sweep_trial: int | None = None) -> dict[str, Any]:
     from mdd.report.tables import variant_of
     from mdd.tasks import get_task
 
@@ -73,6 +73,8 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
         # machine) and in this evaluation; "" where not recorded (records before 2026-12-20).
         "precision": precision, "eval_precision": eval_precision,
         "episodes": len(scores), "eval_seed": int(eval_seed),
+        # A sweep trial's run (the trial's number): chosen on these very runs, so never in a table cell
+        "sweep_trial": sweep_trial,
         "normalized_mean": round(sum(scores) / len(scores), 4) if scores else None, "normalized": scores,
         "train_seconds": None if train_seconds is None else round(float(train_seconds), 1),
         "eval_seconds": None if eval_seconds is None else round(float(eval_seconds), 1),
@@ -227,7 +229,8 @@ def _records_of_run(client, run) -> list[dict[str, Any]]:
                 train_seconds=train_seconds, eval_seconds=result.get("seconds"), machine=tags.get("mdd.machine", ""),
                 recipe=int(tags["mdd.recipe"]) if tags.get("mdd.recipe", "").isdigit() else None,
                 eval_recipe=result.get("recipe"), precision=tags.get("mdd.precision", ""),
-                eval_precision=result.get("precision", ""), commits=tags.get("mdd.commits", "").split() or None))
+                eval_precision=result.get("precision", ""), commits=tags.get("mdd.commits", "").split() or None,
+                sweep_trial=int(tags["mdd.trial"]) if tags.get("mdd.trial", "").isdigit() else None))
     return out
 
 

@@ -247,8 +247,9 @@ def variant_of(config: dict | None, profile: str, task: str, method: str) -> str
 
 
 def measurements(records: list[dict], finished_only: bool = True) -> list[Measurement]:
-    """The records' measurements; retired records (``mdd-report retire``) are left out."""
-    ms = [Measurement.from_record(r) for r in records if not r.get("retired")]
+    """The records' measurements; retired records (``mdd-report retire``) and a sweep's trials (its
+    best was picked on them: ``mdd-report ablations --sweep`` re-measures it) are left out."""
+    ms = [Measurement.from_record(r) for r in records if not r.get("retired") and r.get("sweep_trial") is None]
     return [m for m in ms if m.finished] if finished_only else ms
 
 
