@@ -516,10 +516,17 @@ def report_main(argv: list[str] | None = None) -> int:
             return cfg
 
         def wanted(run):
+            from mdd import accel
+            from mdd import device as devices
+
             cfg = config(run)
             steps = cfg.bc.steps if run.method == "bc" else cfg.train.steps
+            # What the planner would compute in here ("auto": bf16 on a CPU with bf16 units): a run of
+            # another precision sits in another table row, so it does not count (BC is fp32 everywhere).
+            precision = None if run.method == "bc" else accel.precision_name(
+                accel.compute_dtype(cfg.train.precision, devices.resolve(cfg.train.device)))
             return (args.profile, steps, variant_of(cfg.to_dict(), args.profile, run.task, run.method),
-                    args.episodes or cfg.eval.episodes)
+                    args.episodes or cfg.eval.episodes, precision)
 
         resolve(args.profile, None, overrides)  # bad profile or override: one line, before any work
         if args.ledger is not None:

@@ -34,7 +34,8 @@ def _log_run(tmp_path, task, schedule, mean, episodes, steps=100, profile="cpu",
     with tracking.run(f"mdd/{task}", params=params,
                       tags={"mdd.task": task, "mdd.schedule": schedule, "mdd.profile": profile,
                             "mdd.dataset_generator": generator, "mdd.method": method,
-                            "mdd.commit": "0123456789ab", "mdd.recipe": "2", **(tags or {})}) as run:
+                            "mdd.commit": "0123456789ab", "mdd.recipe": "2", "mdd.precision": "fp32",
+                            **(tags or {})}) as run:
         pass
     scores = _scores(mean, episodes)
     path = tmp_path / f"{run.run_id}" / "eval.json"
@@ -142,7 +143,7 @@ def test_runs_of_another_variant_get_their_own_row(store, tmp_path):
     params = {**resolve("cpu").flat(), "train.steps": 100, "planner.time_embedding": "dv"}
     with tr.run("mdd/maze2d-umaze", params=params, tags={"mdd.task": "maze2d-umaze", "mdd.schedule": "15x31",
                                                          "mdd.profile": "cpu", "mdd.dataset_generator": "mdd.x",
-                                                         "mdd.recipe": "2"}) as run:
+                                                         "mdd.recipe": "2", "mdd.precision": "fp32"}) as run:
         pass
     path = tmp_path / "variant" / "eval.json"
     path.parent.mkdir()
@@ -152,7 +153,7 @@ def test_runs_of_another_variant_get_their_own_row(store, tmp_path):
     assert {m.variant for m in ms} == {"", "planner.time_embedding=dv"}
     t1 = tables.build_table1(ms)
     assert _row(t1, "DV", note_has="100 steps, planner.time_embedding=dv").cells["maze2d-umaze"].mean == 10.0
-    plain = [r for r in t1.rows if r.method == "DV" and r.note == "generated data, cpu profile, 100 steps; recipe 2"]
+    plain = [r for r in t1.rows if r.method == "DV" and r.note == "generated data, cpu profile, 100 steps; recipe 2; fp32"]
     assert len(plain) == 1 and plain[0].cells["maze2d-umaze"].mean == 90.0
 
 
@@ -175,10 +176,10 @@ def test_report_command_writes_tables_and_figures(store, tmp_path, capsys):
     assert {"scores-maze2d.png", "scores-maze2d.pdf", "scores-kitchen.png"} <= names  # from the eval.json artifacts
     assert {"learning-maze2d-umaze.png", "learning-maze2d-umaze.md", "learning-maze2d-umaze.csv"} <= names
     curve = (out / "learning-maze2d-umaze.md").read_text()
-    assert "| 5x31, cpu profile, generated data, 1 run of 100 steps evaluated at 50/100, recipe 2 | 50 | 40.0" in curve
+    assert "| 5x31, cpu profile, generated data, 1 run of 100 steps evaluated at 50/100, recipe 2, fp32 | 50 | 40.0" in curve
     assert "| 100 | 60.0" in curve
     assert "| BC, cpu profile, generated data, recipe 2 | — | 88.0" in curve
-    assert "| 15x31, cpu profile, generated data, 1 run of 100 steps evaluated at 100, recipe 2 | 100 | 90.0" in curve  # a point
+    assert "| 15x31, cpu profile, generated data, 1 run of 100 steps evaluated at 100, recipe 2, fp32 | 100 | 90.0" in curve  # a point
     assert "17x31" not in curve  # other schedules' single finished runs are table cells only
     assert not [n for n in names if n.startswith(".partial")]
     sources = json.loads((out / "sources.json").read_text())
@@ -241,7 +242,9 @@ def test_bad_input_is_one_line(tmp_path, monkeypatch, capsys):
 
 
 def test_ablations_dry_run_lists_what_the_tables_lack(store, capsys, monkeypatch):
-    from mdd import provenance
+    from mdd import accel, provenance
+
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: False)  # "auto" computes in fp32, as the fixture did
 
     base = ["ablations", "--domain", "maze2d", "--profile", "cpu", "--dry-run", "--set", "train.steps=100"]
     monkeypatch.setattr(provenance, "RECIPE", 2)  # the fixture's runs are of recipe 2
@@ -501,15 +504,36 @@ def test_tables_from_a_store_never_overwrite_the_committed_reports_by_default(st
 
 
 def test_ablations_read_what_is_measured_from_a_ledger(tmp_path, capsys, monkeypatch):
-    from mdd import provenance
+    from mdd import accel, provenance
 
     monkeypatch.setattr(provenance, "RECIPE", 2)
     book = tmp_path / "runs.jsonl"
-    book.write_text(json.dumps(_record("a", 50.0, schedule="17x31")) + "\n")
-    assert report_main(["ablations", "--domain", "maze2d", "--ledger", str(book), "--dry-run",
-                        "--set", "train.steps=100", "--episodes", "2"]) == 0
+    book.write_text(json.dumps(_record("a", 50.0, schedule="17x31", precision="bf16")) + "\n")
+    args = ["ablations", "--domain", "maze2d", "--ledger", str(book), "--dry-run", "--set", "train.steps=100",
+            "--episodes", "2"]
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: True)
+    assert report_main(args) == 0
     out = capsys.readouterr().out
     assert "missing: maze2d-umaze 25x31 seed 0 (cpu)" in out and "missing: maze2d-umaze 17x31" not in out
+
+
+def test_ablations_run_again_what_was_measured_in_another_precision(tmp_path, capsys, monkeypatch):
+    """A bf16 run sits in its own table row: on a CPU where "auto" computes in fp32 (or for a record
+    from before precisions were recorded) it is missing; BC computes in fp32 everywhere and counts."""
+    from mdd import accel, provenance
+
+    monkeypatch.setattr(provenance, "RECIPE", 2)
+    book = tmp_path / "runs.jsonl"
+    bc = {**_record("bc", 50.0, schedule="", precision="bf16"), "method": "bc", "steps": 100, "planned_steps": 100}
+    book.write_text("".join(json.dumps(r) + "\n" for r in (
+        _record("a", 50.0, schedule="17x31", precision="bf16"), _record("b", 50.0, schedule="25x31"), bc)))
+    args = ["ablations", "--domain", "maze2d", "--ledger", str(book), "--dry-run", "--set", "train.steps=100",
+            "--set", "bc.steps=100", "--episodes", "2", "--tasks", "maze2d-umaze", "--bc"]
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: False)
+    assert report_main(args) == 0
+    out = capsys.readouterr().out
+    assert "missing: maze2d-umaze 17x31 seed 0 (cpu)" in out and "missing: maze2d-umaze 25x31 seed 0 (cpu)" in out
+    assert "missing: maze2d-umaze bc" not in out
 
 
 def test_retired_records_stay_in_the_ledger_and_leave_the_tables(tmp_path, capsys):

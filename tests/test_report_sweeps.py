@@ -122,9 +122,10 @@ def test_a_sweep_folder_is_read_from_its_study(tmp_path):
 
 
 def test_ablations_re_measure_a_sweeps_best_at_fresh_seeds(tmp_path, capsys, monkeypatch):
-    from mdd import provenance
+    from mdd import accel, provenance
 
     monkeypatch.setattr(provenance, "RECIPE", 3)
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: True)  # "auto" computes in bf16, as the records did
     snap = tmp_path / "sweep-mz.json"
     snap.write_text(sweeps.snapshot(_result()))
     ledger = tmp_path / "runs.jsonl"

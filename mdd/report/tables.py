@@ -486,24 +486,27 @@ def table_schedules(domain: str, extra: tuple[str, ...] = ()) -> list[str]:
 
 
 def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], seeds: Iterable[int], bc: bool,
-                 wanted: Callable[[PlannedRun], tuple[str, int, str, int]]) -> list[PlannedRun]:
+                 wanted: Callable[[PlannedRun], tuple[str, int, str, int, str | None]]) -> list[PlannedRun]:
     """The runs of ``schedules`` (and BC) x ``tasks`` x training ``seeds`` that no measurement
     matches. ``wanted(run)`` is what a match must have: (profile, training steps, variant, episodes at
-    least); a match is also of today's recipe, trained and evaluated, on generated data."""
+    least, precision or None for any); a match is also of today's recipe, trained and evaluated, on
+    generated data."""
     recipe = str(provenance.RECIPE)
-    have: dict[tuple, int] = {}
+    have: dict[tuple, dict[str, int]] = {}
     for m in ms:
         if m.recipe == recipe and m.data == "generated":
-            key = (m.task, m.method, m.schedule, m.seed, m.profile, m.steps, m.variant)
-            have[key] = max(have.get(key, 0), m.episodes)
+            by_precision = have.setdefault((m.task, m.method, m.schedule, m.seed, m.profile, m.steps, m.variant), {})
+            by_precision[m.precision] = max(by_precision.get(m.precision, 0), m.episodes)
     methods = [("mdd", s) for s in schedules] + ([("bc", "")] if bc else [])
     out = []
     for method, schedule in methods:
         for task in tasks:
             for seed in seeds:
                 run = PlannedRun(task, method, schedule, seed)
-                profile, steps, variant, episodes = wanted(run)
-                if have.get((task, method, schedule, seed, profile, steps, variant), -1) < episodes:
+                profile, steps, variant, episodes, precision = wanted(run)
+                measured = have.get((task, method, schedule, seed, profile, steps, variant), {})
+                most = max((n for p, n in measured.items() if precision is None or p == precision), default=-1)
+                if most < episodes:
                     out.append(run)
     return out
 
