@@ -129,7 +129,7 @@ def _sweep_reports(results: list[sweeps.SweepResult], measured: list[tables.Meas
 def default_sweeps(out_dir: Path) -> list[Path]:
     """The sweeps under runs/sweeps/, and the snapshots in ``out_dir`` of sweeps not there."""
     folders = sorted(p.parent for p in Path("runs/sweeps").glob("*/study.db"))
-    names = {p.resolve().name for p in folders}
+    names = {p.absolute().name for p in folders}
     snaps = sorted(p for p in out_dir.glob("sweep-*.json") if p.stem[len("sweep-"):] not in names)
     return folders + snaps
 

@@ -70,7 +70,7 @@ def load(path: Path) -> SweepResult:
     rows = [{k: v for k, v in r.items() if k != "scores"} for r in ranked(study)]
     for r in rows:
         r["ci"] = list(r["ci"]) if r["ci"] else None
-    return SweepResult(path.resolve().name, meta["domain"], sorted(tasks, key=_task_order(meta["domain"])),
+    return SweepResult(path.absolute().name, meta["domain"], sorted(tasks, key=_task_order(meta["domain"])),
                        int(meta.get("seeds", 1)), meta.get("profile", ""), dict(settings.get("overrides", {})),
                        rows, counts)
 
