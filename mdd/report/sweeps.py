@@ -231,7 +231,7 @@ def schedules_shown(result: SweepResult, t: tables.Table, top: int) -> dict[str,
     """The schedules of the schedule figure: the sweep's best beside DV's and the hand-picked ones."""
     shown = {f"sweep #{k}": r["schedule"] for k, r in enumerate(result.top(top), 1)}
     shown["DV"] = str(domain_tasks(result.domain)[0].dv_schedule)
-    for row in t.rows:
-        if row.method.startswith("hand-picked"):
-            shown.setdefault(row.method, row.schedules[result.domain])
+    picked = list(dict.fromkeys(r.schedules[result.domain] for r in t.rows if r.method.startswith("hand-picked")))
+    for k, sched in enumerate(picked, 1):
+        shown["hand-picked" + (f" {k}" if len(picked) > 1 else "")] = sched
     return shown
