@@ -299,3 +299,33 @@ def test_the_ray_reporter_prunes_by_the_spaces_pruner(tmp_path, pruner, pruned):
     bad = study.ask()
     reporter = _StorageReporter(storage, "s", pruner)
     assert reporter.report(bad.number, -10.0, 0) is pruned
+
+
+def test_the_paired_pruner_stops_a_trial_worse_episode_by_episode_not_one_within_noise(tmp_path):
+    """The Wilcoxon pruner compares a trial's rung episodes with the best trial's, pair by pair
+    (the same episode seeds): consistently worse stops; the same up to noise goes on, though a
+    rung's mean could fall either side of a median."""
+    from mdd.sweep.runner import LocalReporter, _StorageReporter, _pruner
+    from mdd.sweep.space import SearchSpace
+    from mdd.sweep.trial import episode_steps
+
+    pruner = _pruner(SearchSpace(domain="maze2d", horizon=32, pruner="wilcoxon"))
+    assert isinstance(pruner, optuna.pruners.WilcoxonPruner)
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(study_name="s", storage=storage, direction="maximize", pruner=pruner)
+    best_scores = {"maze2d-large": [120.0, 105.0, 115.0, 80.0, -6.0], "maze2d-medium": [123.0, 108.0, 120.0, 96.0, -4.0]}
+    best = study.ask()
+    for step, value in episode_steps(0, best_scores).items():
+        best.report(value, step)
+    study.tell(best, 55.0)
+    local = LocalReporter(study)
+    worse, level = study.ask(), study.ask()
+    local.trials = {worse.number: worse, level.number: level}
+    assert local.report_values(worse.number, episode_steps(0, {k: [v - 15.0 for v in vs] for k, vs in best_scores.items()}))
+    jitter = {k: [v + (0.4 if i % 2 else -0.4) for i, v in enumerate(vs)] for k, vs in best_scores.items()}
+    assert not local.report_values(level.number, episode_steps(0, jitter))
+    # the same through the Ray reporter's storage path
+    other = study.ask()
+    remote = _StorageReporter(storage, "s", pruner)
+    assert remote.report_values(other.number, episode_steps(0, {k: [v - 15.0 for v in vs] for k, vs in best_scores.items()}))
+    assert set(episode_steps(1, best_scores)) == {100_000 + i * 10_000 + k for i in (0, 1) for k in range(5)}

@@ -20,6 +20,7 @@ import json
 import os
 import secrets
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -80,6 +81,10 @@ def _sampler(space: SearchSpace, seed: int) -> optuna.samplers.BaseSampler:
 def _pruner(space: SearchSpace) -> optuna.pruners.BasePruner:
     if space.pruner == "none" or space.rungs < 2:
         return optuna.pruners.NopPruner()
+    if space.pruner == "wilcoxon":  # the trials report every rung episode (TrialSpec.paired)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.pruners.WilcoxonPruner(p_threshold=0.1)
     if space.pruner == "hyperband":
         return optuna.pruners.HyperbandPruner(min_resource=1, max_resource=space.rungs - 1)
     return optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=0)
@@ -99,8 +104,12 @@ class LocalReporter:
         self.trials: dict[int, optuna.trial.Trial] = {}
 
     def report(self, number: int, value: float, step: int) -> bool:
+        return self.report_values(number, {step: value})
+
+    def report_values(self, number: int, values: dict[int, float]) -> bool:
         trial = self.trials[number]
-        trial.report(value, step)
+        for step, value in values.items():
+            trial.report(value, step)
         return trial.should_prune()
 
 
@@ -392,10 +401,14 @@ class _StorageReporter:
         self.ids: dict[int, int] = {}
 
     def report(self, number: int, value: float, step: int) -> bool:
+        return self.report_values(number, {step: value})
+
+    def report_values(self, number: int, values: dict[int, float]) -> bool:
         if number not in self.ids:
             self.ids[number] = next(t._trial_id for t in self.study.get_trials(deepcopy=False) if t.number == number)
         trial = optuna.trial.Trial(self.study, self.ids[number])
-        trial.report(value, step)
+        for step, value in values.items():
+            trial.report(value, step)
         return bool(trial.should_prune())
 
 
@@ -404,9 +417,12 @@ class _ActorReporter:
         self.handle = handle
 
     def report(self, number: int, value: float, step: int) -> bool:
+        return self.report_values(number, {step: value})
+
+    def report_values(self, number: int, values: dict[int, float]) -> bool:
         import ray
 
-        return ray.get(self.handle.report.remote(number, value, step))
+        return ray.get(self.handle.report_values.remote(number, values))
 
 
 # -- the driver ------------------------------------------------------------------------------
@@ -630,6 +646,7 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             spec = TrialSpec(number=trial.number, schedule=str(schedule), tasks=tasks, datasets=datasets,
                              profile=space.profile, overrides=overrides, seeds=list(range(opts.seeds)),
                              rungs=space.rungs, rung_episodes=space.rung_episodes or profile_cfg.eval.rung_episodes,
+                             paired=space.pruner == "wilcoxon",
                              episodes=space.episodes or profile_cfg.eval.episodes,
                              work_dir=work_dir, experiment="mdd-sweep", parent_run_id=parent.run_id,
                              track=opts.track)

@@ -20,6 +20,11 @@ from mdd.schedule import Schedule
 
 SWEEPS_DIR = Path(__file__).resolve().parent / "spaces"  # package data: there in a wheel too
 WEIGHT_LOW = 0.05
+# wilcoxon: a trial stops when its rung episodes are, pair by pair with the best trial's (the same
+# episode seeds), worse by a signed-rank test; median and hyperband compare the rungs' means,
+# which a few episodes cannot tell apart (5 Maze2D episodes scored 87.5 and 87.6 for two schedules
+# whose 20-episode scores were 55.3 and 55.8, and the median pruner stopped a third at 87.5).
+PRUNERS = ("wilcoxon", "median", "hyperband", "none")
 
 
 class ConstraintViolation(Exception):
@@ -41,7 +46,7 @@ class SearchSpace:
     rung_episodes: int | None = None  # None: the profile's eval.rung_episodes
     episodes: int | None = None  # None: the profile's eval.episodes
     sampler: str = "tpe"
-    pruner: str = "median"
+    pruner: str = "wilcoxon"
     overrides: dict[str, Any] = field(default_factory=dict)
     source: str = "<defaults>"
 
@@ -118,8 +123,8 @@ class SearchSpace:
             raise ConfigError(f"{self.source}: fidelity.rungs, episodes and fidelity.episodes must be >= 1")
         if self.sampler not in {"tpe", "random"}:
             raise ConfigError(f"{self.source}: sampler {self.sampler!r} is not 'tpe' or 'random'")
-        if self.pruner not in {"median", "hyperband", "none"}:
-            raise ConfigError(f"{self.source}: pruner {self.pruner!r} is not 'median', 'hyperband' or 'none'")
+        if self.pruner not in PRUNERS:
+            raise ConfigError(f"{self.source}: pruner {self.pruner!r} is not one of {', '.join(PRUNERS)}")
         return self
 
 
@@ -187,7 +192,7 @@ def load_space(path: str | Path) -> SearchSpace:
         profile=data.get("profile", "cpu"), rungs=get(fid, "rungs", 3, "fidelity.rungs"),
         rung_episodes=get(fid, "episodes", None, "fidelity.episodes"),
         episodes=_int(source, "episodes", data["episodes"]) if "episodes" in data else None,
-        sampler=data.get("sampler", "tpe"), pruner=data.get("pruner", "median"),
+        sampler=data.get("sampler", "tpe"), pruner=data.get("pruner", "wilcoxon"),
         overrides=dict(data.get("overrides", {})), source=source,
     )
     return space.validate()

@@ -37,6 +37,22 @@ class Reporter(Protocol):
     def report(self, number: int, value: float, step: int) -> bool:
         """Record an intermediate value; True when the trial should stop (pruned)."""
 
+    def report_values(self, number: int, values: dict[int, float]) -> bool:
+        """Record several intermediate values (step -> value) at once; True when the trial should stop."""
+
+
+def episode_steps(rung: int, per_task: dict[str, list[float]]) -> dict[int, float]:
+    """A rung's episodes as the paired pruner's instances: step ``rung * 100000 + task * 10000 + k``
+    for the k-th episode of the task (seeds in order), the same step for the same episode seed in
+    every trial of a sweep."""
+    out = {}
+    for i, name in enumerate(sorted(per_task)):
+        if len(per_task[name]) >= 10_000:
+            raise ValueError(f"{len(per_task[name])} rung episodes for {name}: at most 9999")
+        for k, value in enumerate(per_task[name]):
+            out[rung * 100_000 + i * 10_000 + k] = float(value)
+    return out
+
 
 @dataclass
 class TrialSpec:
@@ -49,6 +65,7 @@ class TrialSpec:
     seeds: list[int] = field(default_factory=lambda: [0])
     rungs: int = 3
     rung_episodes: int = 5
+    paired: bool = False  # report each rung episode (the Wilcoxon pruner), not the rung's mean
     episodes: int = 20
     work_dir: str = "."
     experiment: str = "mdd-sweep"
@@ -206,10 +223,12 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
                           extra_tags={"mdd.trial": str(spec.number), "mdd.seed": str(seed)})
             if rung == len(stops) - 1:
                 break
-            value, se, scores = _summaries(evaluate_all(spec.rung_episodes))
+            per_task = evaluate_all(spec.rung_episodes)
+            value, se, scores = _summaries(per_task)
             attempt.log(f"rung {rung + 1} at step {stop}: {value:.2f}")
             trial_run.metrics({"rung/score": value}, step=stop)
-            if reporter is not None and reporter.report(spec.number, value, rung):
+            if reporter is not None and (reporter.report_values(spec.number, episode_steps(rung, per_task)) if spec.paired
+                                         else reporter.report(spec.number, value, rung)):
                 seconds = time.perf_counter() - start
                 trial_run.tags({"mdd.state": "pruned"})
                 trial_run.metrics({"time/seconds": seconds})

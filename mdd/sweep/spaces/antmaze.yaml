@@ -14,5 +14,5 @@ profile: cpu           # training profile of every trial (mdd/config.py)
 fidelity:
   rungs: 3             # training is split in 3; the first 2 cut points are evaluated for pruning
 sampler: tpe           # tpe or random (seeded by --seed)
-pruner: median         # median, hyperband or none
+pruner: wilcoxon       # wilcoxon (episode by episode against the best trial), median, hyperband or none
 overrides: {}          # config overrides for every trial, e.g. {train.steps: 20000}

@@ -16,5 +16,5 @@ fidelity:
   rungs: 3             # training is split in 3; the first 2 cut points are evaluated for pruning
   # episodes: 5        # episodes per task at those evaluations (default: the profile's eval.rung_episodes)
 sampler: tpe           # tpe or random (seeded by --seed)
-pruner: median         # median, hyperband or none
+pruner: wilcoxon       # wilcoxon (episode by episode against the best trial), median, hyperband or none
 overrides: {}          # config overrides for every trial, e.g. {train.steps: 20000}
