@@ -235,6 +235,16 @@ def test_heartbeat_names_running_trials_and_their_rungs():
     beat = _Heartbeat(lines.append, every=0.0)
     beat.tick(study, {trial.number: (trial, "15x31", time.perf_counter() - 61)})
     assert lines == ["    running: trial 0 15x31 1:01 (rung 1: 5.0)"]
+    # a paired pruner's trial reports every rung episode: the line shows each rung's mean
+    from mdd.sweep.trial import episode_steps
+
+    paired = study.ask()
+    for rung, scores in enumerate(({"a": [10.0, 20.0], "b": [30.0, 40.0]}, {"a": [50.0, 50.0], "b": [50.0, 50.0]})):
+        for step, value in episode_steps(rung, scores).items():
+            paired.report(value, step)
+    lines.clear()
+    _Heartbeat(lines.append, every=0.0, paired=True).tick(study, {paired.number: (paired, "5x10,20x21", time.perf_counter())})
+    assert lines == ["    running: trial 1 5x10,20x21 0:00 (rung 1: 25.0, rung 2: 50.0)"]
 
 
 def test_rungs_flag_is_checked(capsys, tmp_path):

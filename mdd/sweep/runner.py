@@ -610,7 +610,7 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
     """Keep ``opts.workers`` trials in flight until ``opts.trials`` have finished."""
     tasks = [t.name for t in opts.domain_tasks()]
     resamples = 0
-    heartbeat = _Heartbeat(echo)
+    heartbeat = _Heartbeat(echo, paired=space.pruner == "wilcoxon")
     while True:
         while len(_finished(study)) + len(running) < opts.trials and len(running) < opts.workers:
             trial = study.ask()
@@ -692,11 +692,22 @@ def expected_remaining(study: optuna.Study, trials: int, workers: int, running: 
             f"({mean:.0f} s per trial measured, {workers} worker{'s' if workers > 1 else ''})")
 
 
+def rung_means(values: dict[int, float], paired: bool) -> dict[int, float]:
+    """A trial's intermediate values as one score per rung: a paired pruner's trials report every
+    rung episode (``episode_steps``: the rung is step // 100000), the others one mean per rung."""
+    if not paired:
+        return dict(values)
+    by_rung: dict[int, list[float]] = {}
+    for step, value in values.items():
+        by_rung.setdefault(step // 100_000, []).append(value)
+    return {r: sum(v) / len(v) for r, v in by_rung.items()}
+
+
 class _Heartbeat:
     """A line every ``every`` seconds while trials run: which, for how long, their rung scores so far."""
 
-    def __init__(self, echo, every: float = 60.0):
-        self.echo, self.every, self.last = echo, every, time.perf_counter()
+    def __init__(self, echo, every: float = 60.0, paired: bool = False):
+        self.echo, self.every, self.last, self.paired = echo, every, time.perf_counter(), paired
 
     def tick(self, study, running) -> None:
         now = time.perf_counter()
@@ -707,7 +718,7 @@ class _Heartbeat:
         parts = []
         for number, (_, schedule, started) in sorted(running.items()):
             minutes, seconds = divmod(int(now - started), 60)
-            rungs = ", ".join(f"rung {k + 1}: {v:.1f}" for k, v in sorted(values.get(number, {}).items()))
+            rungs = ", ".join(f"rung {k + 1}: {v:.1f}" for k, v in sorted(rung_means(values.get(number, {}), self.paired).items()))
             parts.append(f"trial {number} {schedule} {minutes}:{seconds:02d}" + (f" ({rungs})" if rungs else ""))
         self.echo("    running: " + "; ".join(parts))
 
