@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.pruning:  # pruned trials do less work, and which are pruned depends on each commit's scores
         text = (revs["change"][0] / "mdd" / "sweep" / "spaces" / "maze2d.yaml").read_text()
         space = work / "maze2d-unpruned.yaml"
-        space.write_text(text.replace("pruner: median", "pruner: none").replace("sampler: tpe", "sampler: random"))
+        space.write_text(re.sub(r"(?m)^pruner:.*$", "pruner: none", re.sub(r"(?m)^sampler:.*$", "sampler: random", text)))
         sweep_args += ["--space", str(space)]
         patched = [label for label, (src, _) in revs.items() if honour_no_pruner(src)]
         if patched:
