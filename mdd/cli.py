@@ -493,7 +493,7 @@ def report_main(argv: list[str] | None = None) -> int:
         if swept:
             found = tuple(r["schedule"] for r in swept.top(args.top))
             schedules = list(dict.fromkeys([str(get_task(tasks[0]).dv_schedule), *extra, *found]))
-            if args.profile not in (None, swept.profile):
+            if args.profile != swept.profile:
                 raise MddError(f"--profile {args.profile}: the sweep trained the {swept.profile} profile; "
                                "re-measure it on that one")
         else:

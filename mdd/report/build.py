@@ -110,8 +110,10 @@ def _sweep_reports(results: list[sweeps.SweepResult], measured: list[tables.Meas
         t = sweeps.table(result, measured, top)
         text = sweeps.to_markdown(result, t, top)
         markdown.append(text)
-        out += _write_table(t, stem)
-        stem.with_suffix(".md").write_text(text)
+        stem.with_suffix(".md").write_text(text)  # the table with the sweep's ranking and the verdicts
+        stem.with_suffix(".tex").write_text(tables.to_latex(t))
+        tables.to_csv(t, stem.with_suffix(".csv"))
+        out += [stem.with_suffix(s) for s in SUFFIXES]
         snap = work / f"sweep-{result.name}.json"
         snap.write_text(sweeps.snapshot(result))
         out.append(snap)

@@ -85,19 +85,12 @@ def _task_order(domain: str):
     return lambda task: (names.index(task) if task in names else len(names), task)
 
 
-def _label(schedule: str, dv: str) -> str:
+def _label(schedule: str, dv: str) -> tuple[str, tuple]:
+    """A compared schedule's row label, and where its row goes (DV, the hand-picked, the DV-J by J)."""
     if schedule == dv:
-        return f"DV {schedule}"
+        return f"DV {schedule}", (1,)
     s = Schedule.parse(schedule)
-    return f"DV-{s.jumps[0]}" if s.is_uniform else f"hand-picked {schedule}"
-
-
-def _rank_of_label(label: str) -> tuple:
-    kind = label.split(" ", 1)[0]
-    order = {"sweep": 0, "DV": 1, "hand-picked": 2}
-    if kind.startswith("DV-"):
-        return (3, int(kind[3:]))
-    return (order.get(kind, 4), label)
+    return (f"DV-{s.jumps[0]}", (3, s.jumps[0])) if s.is_uniform else (f"hand-picked {schedule}", (2, schedule))
 
 
 def table(result: SweepResult, ms: list[tables.Measurement], top: int = 3) -> tables.Table:
@@ -117,18 +110,18 @@ def table(result: SweepResult, ms: list[tables.Measurement], top: int = 3) -> ta
         note = tables._note(key)
         covered = [s for s in {m.schedule for m in group}
                    if all(any(m.schedule == s and m.task == t for m in group) for t in tasks)]
-        block = []
+        keyed = []
         for sched in covered:
             if sched in best:
                 k, r = best[sched]
-                label = f"sweep #{k} {sched}"
+                label, order = f"sweep #{k} {sched}", (0, k)
                 extra = f"; in the sweep {r['score']:.1f} ± {r['se']:.1f} (trial {r['trial']}, {_seed_span(result.seeds)})"
             else:
-                label, extra = _label(sched, dv), ""
+                (label, order), extra = _label(sched, dv), ""
             row = tables._measured_row(label, [m for m in group if m.schedule == sched], columns, note + extra)
             row.group, row.schedules = note, {result.domain: sched}
-            block.append(row)
-        block.sort(key=lambda r: _rank_of_label(r.method))
+            keyed.append((order, row))
+        block = [row for _, row in sorted(keyed, key=lambda kr: kr[0])]
         bc = tables._bc_row([m for m in ms if m.task in tasks], key, columns)
         tables._mark_below_bc(block, bc)
         rows += block + ([bc] if bc else [])
