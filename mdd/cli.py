@@ -421,7 +421,8 @@ def report_main(argv: list[str] | None = None) -> int:
     abl.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default: the profile's)")
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
     abl.add_argument("--out", type=Path, default=Path("runs") / "ablations",
-                     help="run folders, OUT/TASK/SCHEDULE/seedN (default: runs/ablations); an unfinished one resumes")
+                     help="run folders, OUT/TASK/SCHEDULE/seedN (default: runs/ablations); an unfinished one resumes, "
+                          "and processes given the same request share its runs (each claims a run under a lock)")
     abl.add_argument("--dry-run", action="store_true", help="list what is missing and stop")
     abl.add_argument("--ledger", type=Path, default=None,
                      help="what has been measured: a results ledger (e.g. reports/runs.jsonl) instead of the MLflow store; "
@@ -456,111 +457,19 @@ def report_main(argv: list[str] | None = None) -> int:
         return 0
 
     def ablations_body(args: argparse.Namespace) -> int:
-        from mdd import checkpoint
-        from mdd.config import parse_set_args, resolve
-        from mdd.evaluate import evaluate
-        from mdd.report.build import store_uri
-        from mdd.report.tables import measured_runs, missing_runs, table_schedules, variant_of
-        from mdd.tasks import domain_tasks, get_task
-        from mdd.train import train
+        from mdd.report import ablations
 
-        names = [t.name for t in domain_tasks(args.domain)]  # unknown domain: one line
-        swept = None
-        if args.sweep is not None:
-            from mdd.report import sweeps
-
-            swept = sweeps.load(args.sweep)
-            if swept.domain != args.domain:
-                raise MddError(f"--sweep {args.sweep} is a {swept.domain} sweep, not {args.domain}")
-            if args.top < 1 or not swept.top(args.top):
-                raise MddError(f"--sweep {args.sweep} has no finished trial to re-measure" if args.top >= 1
-                               else f"--top {args.top}: re-measure at least 1 schedule")
-        tasks = (swept.tasks if swept and args.tasks is None else names if args.tasks is None
-                 else [t.strip() for t in args.tasks.split(",") if t.strip()])
-        if not tasks or set(tasks) - set(names):
-            raise MddError(f"--tasks {args.tasks!r}: choose among {', '.join(names)}")
-        if args.seeds < 1 or (args.episodes is not None and args.episodes < 1):
-            raise MddError("--seeds and --episodes must be at least 1")
-        args.profile = args.profile or (swept.profile if swept else "cpu")
-        first_seed = args.first_seed if args.first_seed is not None else (swept.seeds if swept else 0)
-        if first_seed < 0:
-            raise MddError(f"--first-seed {first_seed}: a training seed is 0 or more")
-        if swept and first_seed < swept.seeds:
-            used = "seed 0" if swept.seeds == 1 else f"seeds 0-{swept.seeds - 1}"
-            raise MddError(f"--first-seed {first_seed}: the sweep trained {used}, which chose its best; "
-                           f"re-measure at seed {swept.seeds} or later")
-        extra = tuple(str(get_task(tasks[0]).validate_schedule(s)) for s in args.schedule)
-        if swept:
-            found = tuple(r["schedule"] for r in swept.top(args.top))
-            schedules = list(dict.fromkeys([str(get_task(tasks[0]).dv_schedule), *extra, *found]))
-            if args.profile != swept.profile:
-                raise MddError(f"--profile {args.profile}: the sweep trained the {swept.profile} profile; "
-                               "re-measure it on that one")
-        else:
-            schedules = table_schedules(args.domain, extra)
-        bc = args.bc or "bc" in args.only
-        if args.only:
-            unknown = set(args.only) - set(schedules) - {"bc"}
-            if unknown:
-                raise MddError(f"--only {', '.join(sorted(unknown))}: not among the table's schedules "
-                               f"({', '.join(schedules)}, bc); add one with --schedule")
-            schedules = [s for s in schedules if s in args.only]
-        overrides = {**(swept.overrides if swept else {}), **parse_set_args(args.set)}
-        if _device(args.device) is not None:
-            overrides["train.device"] = args.device
-
-        def config(run):
-            task = get_task(run.task)
-            cfg = resolve(args.profile, task.overrides_for(args.profile), {**overrides, "train.seed": run.seed})
-            task.check_config(cfg)
-            return cfg
-
-        def wanted(run):
-            from mdd import accel
-            from mdd import device as devices
-
-            cfg = config(run)
-            steps = cfg.bc.steps if run.method == "bc" else cfg.train.steps
-            # What the planner would compute in here ("auto": bf16 on a CPU with bf16 units): a run of
-            # another precision sits in another table row, so it does not count (BC is fp32 everywhere).
-            precision = None if run.method == "bc" else accel.precision_name(
-                accel.compute_dtype(cfg.train.precision, devices.resolve(cfg.train.device)))
-            return (args.profile, steps, variant_of(cfg.to_dict(), args.profile, run.task, run.method),
-                    args.episodes or cfg.eval.episodes, precision)
-
-        resolve(args.profile, None, overrides)  # bad profile or override: one line, before any work
-        if args.ledger is not None:
-            from mdd.report import ledger
-            from mdd.report.tables import measurements
-
-            have = measurements(ledger.read(args.ledger)) if args.ledger.exists() else []
-        else:
-            try:
-                have = measured_runs(store_uri(None))
-            except MddError:
-                have = []  # no store yet: everything is missing
-        seeds = range(first_seed, first_seed + args.seeds)
-        todo = missing_runs(have, tasks, schedules, seeds, bc, wanted)
+        _device(args.device)  # CUDA asked for where there is none: one line
+        request = ablations.request_from_args(args)
+        todo = request.missing(ablations.measured(args.ledger))
         for run in todo:
-            print(f"missing: {run.name} ({args.profile})")
+            print(f"missing: {run.name} ({request.profile})")
         if args.dry_run or not todo:
             print(f"{len(todo)} runs missing" if todo else "the tables have every run asked for")
             return 0
-        for k, run in enumerate(todo, 1):
-            task, cfg = get_task(run.task), config(run)
-            dataset, source = resolve_dataset(task, None, cfg.data.size or None, progress=not args.quiet)
-            run_dir = args.out / run.task / (run.schedule.replace(",", "_") or run.method) / f"seed{run.seed}"
-            schedule = task.validate_schedule(run.schedule or str(task.dv_schedule))
-            train(task, schedule, cfg, dataset, run_dir, resume=(run_dir / checkpoint.NAME).exists(),
-                  profile=args.profile, dataset_source=source, method=run.method, progress=not args.quiet,
-                  track=not args.no_mlflow)
-            res = evaluate(run_dir, args.episodes, progress=not args.quiet, track=not args.no_mlflow)
-            if args.ledger is not None:
-                from mdd.report import ledger
-
-                ledger.append(args.ledger, [ledger.record_from_run(run_dir, res)])
-            print(f"[{k}/{len(todo)}] {run.name}: normalized {res.normalized_mean:.1f} ± {res.normalized_se:.1f} "
-                  f"({res.episodes} episodes, {res.seconds:.0f} s)", flush=True)
+        done, left = ablations.run_missing(request, todo, args.out, args.ledger, track=not args.no_mlflow,
+                                           progress=not args.quiet)
+        print(f"{done} runs measured here" + (f", {left} left to the processes that hold them" if left else ""))
         return 0
 
     def export_body(args: argparse.Namespace) -> int:

@@ -566,3 +566,48 @@ def test_without_a_paper_schedule_mdd_is_the_best_mixed_density_schedule():
     only_uniform = tables.measurements([_record("a", 70.0, schedule="25x31"), _record("c", 50.0)])
     (mdd,) = [r for r in tables.build_table2(only_uniform)["maze2d"].rows if r.method == "MDD" and r.source == "measured"]
     assert "no schedule measured" in mdd.note and not any(mdd.cells.values())
+
+
+def test_two_ablations_processes_share_a_request_and_never_run_one_twice(tmp_path, capsys, monkeypatch):
+    """A run another process holds is left to it; one measured by another process after this one
+    listed what is missing is not run again; the rest is trained, evaluated and recorded here."""
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from mdd import accel, evaluate, provenance, train
+    from mdd.data import defaults
+    from mdd.report import ablations, ledger
+
+    monkeypatch.setattr(provenance, "RECIPE", 2)
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: False)
+    book, out = tmp_path / "runs.jsonl", tmp_path / "runs"
+    request = ablations.Request("maze2d", "cpu", ["maze2d-umaze"], ["15x31", "17x31", "25x31"], range(0, 1), False,
+                                {"train.steps": 100}, episodes=2)
+    todo = request.missing(ablations.measured(book))
+    assert [r.schedule for r in todo] == ["15x31", "17x31", "25x31"]
+    trained = []
+    monkeypatch.setattr(defaults, "default_dataset", lambda *a, **k: (None, "generated"))
+    monkeypatch.setattr(train, "train", lambda task, schedule, cfg, ds, folder, **k: trained.append(str(schedule)))
+    monkeypatch.setattr(evaluate, "evaluate", lambda folder, episodes, **k: SimpleNamespace(
+        normalized_mean=50.0, normalized_se=1.0, episodes=episodes, seconds=1.0, folder=folder))
+    monkeypatch.setattr(ledger, "record_from_run", lambda folder, res: _record(
+        folder.parent.name, 50.0, schedule=folder.parent.name.replace("_", ","), precision="fp32"))
+    held = ablations.run_dir(out, todo[1])
+    held.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", "import sys; from filelock import FileLock; "
+                               f"lock = FileLock({str(held / ablations.LOCK_NAME)!r}); lock.acquire(); "
+                               "print('held', flush=True); sys.stdin.read()"],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        ledger.append(book, [_record("25x31", 50.0, schedule="25x31", precision="fp32")])  # another process finished it meanwhile
+        assert ablations.run_missing(request, todo, out, book, track=False, progress=False) == (1, 1)
+    finally:
+        holder.communicate("")
+    assert trained == ["15x31"]
+    printed = capsys.readouterr().out
+    assert "maze2d-umaze 17x31 seed 0: another process has it" in printed
+    assert "maze2d-umaze 25x31 seed 0: measured meanwhile" in printed
+    assert [r["schedule"] for r in ledger.read(book)] == ["25x31", "15x31"]
+    assert [r.schedule for r in request.missing(ablations.measured(book))] == ["17x31"]  # once its holder is done
