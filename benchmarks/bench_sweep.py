@@ -5,7 +5,9 @@ sweep in its own folder, unpruned and with the random sampler unless ``--pruning
 does less work, and which trials are pruned, or which schedules TPE proposes next, depends on each
 commit's scores; a commit whose Ray reporter ignored the space's pruner, as every one before the
 fix did, is patched in its scratch worktree to honour it), in this order: baseline cold, change cold,
-baseline warm, change warm. "Cold" starts from empty compile caches (inductor's with its
+baseline warm, change warm; with ``--rounds N`` each cache state N times, the order of the two
+commits reversed in every other round (ABBA), so a machine that drifts slower or faster over the
+run does not favour the commit that runs last, and each cache state's ratio is pooled over rounds. "Cold" starts from empty compile caches (inductor's with its
 precompiled headers, and the one mdd's CPU kernels are built into, as on a fresh machine); "warm"
 reuses the caches its own cold run left. Both commits read one dataset, generated before any timing. With ``--quickstart``
 the README's main job also runs under each commit, cold. With ``--breakdown`` a probe measures,
@@ -178,6 +180,24 @@ def machine() -> str:
     return described()
 
 
+def pooled(runs: dict, caches: list[str]) -> dict:
+    """Per cache state: both commits' walls summed over rounds (the same trials in each), their ratio,
+    and each round's own ratio."""
+    out = {}
+    for state in caches:
+        pairs = {}
+        for name, r in runs.items():
+            label, rest = name.split(" ", 1)
+            if rest.split(" #")[0] == state and label in ("baseline", "change"):
+                pairs.setdefault(r.get("round", 1), {})[label] = r["wall_s"]
+        full = [p for _, p in sorted(pairs.items()) if len(p) == 2]
+        if full:
+            base, change = sum(p["baseline"] for p in full), sum(p["change"] for p in full)
+            out[state] = {"baseline_s": base, "change_s": change, "speedup": base / change,
+                          "rounds": [p["baseline"] / p["change"] for p in full]}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -185,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--change", default="HEAD", help="the commit with the change")
     p.add_argument("--preset", choices=sorted(PRESETS), default="short", help="the sweep's settings beyond SWEEP")
     p.add_argument("--caches", default="cold,warm", help="which cache states to run the sweep in, in order (none: skip it)")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="runs of each cache state per commit, the commits' order reversed every other round")
     p.add_argument("--pruning", action="store_true",
                    help="keep the space's pruner (then the commits' trials may do different work)")
     p.add_argument("--quickstart", action="store_true", help="also time the README's main job, cold, under each")
@@ -196,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     caches = [c for c in args.caches.split(",") if c and c != "none"]
     if not set(caches) <= {"cold", "warm"}:
         p.error(f"--caches {args.caches!r}: a comma-separated choice of cold, warm (or none)")
+    if args.rounds < 1:
+        p.error(f"--rounds {args.rounds}: at least 1")
     work = args.work or Path(tempfile.mkdtemp(prefix="mdd-bench-sweep-"))
     work.mkdir(parents=True, exist_ok=True)
     revs = {label: checkout(rev, work) for label, rev in (("baseline", args.baseline), ("change", args.change))}
@@ -222,16 +246,18 @@ def main(argv: list[str] | None = None) -> int:
                      "date": time.strftime("%Y-%m-%d"), "runs": {},
                      "patched_reporter": patched}
     for cache_state in caches:
-        for label, (src, commit) in revs.items():
-            cache = work / f"caches-{commit}"
-            if cache_state == "cold":
-                shutil.rmtree(cache, ignore_errors=True)
-            name = f"{label} {cache_state}"
-            home = work / f"{label}-{cache_state}-{time.strftime('%H%M%S')}"
-            r = run_sweep(src, sweep_args, cache, data, home, work / f"{label}-{cache_state}.log")
-            results["runs"][name] = r | {"commit": commit}
-            print(f"{name:<16} {commit}: {r['trained']} trials in {r['wall_s']:.0f} s = {r['trials_per_hour']:.1f} "
-                  f"trials/hour; trial s {r['trial_s']}; summed over trials {r['split_s']}", flush=True)
+        for round_ in range(args.rounds):
+            order = list(revs.items()) if round_ % 2 == 0 else list(revs.items())[::-1]
+            for label, (src, commit) in order:
+                cache = work / f"caches-{commit}"
+                if cache_state == "cold":
+                    shutil.rmtree(cache, ignore_errors=True)
+                name = f"{label} {cache_state}" + (f" #{round_ + 1}" if round_ else "")
+                home = work / f"{label}-{cache_state}-{time.strftime('%H%M%S')}"
+                r = run_sweep(src, sweep_args, cache, data, home, work / f"{label}-{cache_state}-{round_ + 1}.log")
+                results["runs"][name] = r | {"commit": commit, "round": round_ + 1}
+                print(f"{name:<19} {commit}: {r['trained']} trials in {r['wall_s']:.0f} s = {r['trials_per_hour']:.1f} "
+                      f"trials/hour; trial s {r['trial_s']}; summed over trials {r['split_s']}", flush=True)
     if args.quickstart:
         for label, (src, commit) in revs.items():
             cache = work / f"quickstart-caches-{commit}"
@@ -256,6 +282,11 @@ def main(argv: list[str] | None = None) -> int:
         base = results["runs"].get(name.replace("change", "baseline"))
         ratio = f"{r['trials_per_hour'] / base['trials_per_hour']:.2f}x" if base is not None and base is not r else ""
         print(f"| {name} | {r['commit']} | {r['trained']} | {r['wall_s']:.0f} | {r['trials_per_hour']:.1f} | {ratio} |")
+    if args.rounds > 1:
+        results["pooled"] = pooled(results["runs"], caches)
+        for state, ratio in results["pooled"].items():
+            print(f"{state}, pooled over {args.rounds} rounds: {ratio['baseline_s']:.0f} s against {ratio['change_s']:.0f} s "
+                  f"= {ratio['speedup']:.2f}x (rounds {', '.join(f'{x:.2f}x' for x in ratio['rounds'])})")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     if not args.keep_sources:
