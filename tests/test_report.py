@@ -347,8 +347,11 @@ def test_committed_tables_are_what_the_committed_ledger_gives(tmp_path):
     from pathlib import Path
 
     root = Path(__file__).resolve().parent.parent / "reports"
-    assert report_main(["tables", "--ledger", str(root / "runs.jsonl"), "--out", str(tmp_path), "--no-figures"]) == 0
-    for name in ["table1.md"] + [p.name for p in root.glob("table2-*.md")] + [p.name for p in root.glob("learning-*.md")]:
+    sweeps = [a for p in sorted(root.glob("sweep-*.json")) for a in ("--sweep", str(p))]
+    assert report_main(["tables", "--ledger", str(root / "runs.jsonl"), "--out", str(tmp_path), "--no-figures",
+                        *sweeps]) == 0
+    names = ["table1.md"] + [p.name for p in root.glob("table2-*.md")] + [p.name for p in root.glob("learning-*.md")]
+    for name in names + [p.name for p in root.glob("sweep-*.md")]:
         assert (tmp_path / name).read_text() == (root / name).read_text(), name
 
 
