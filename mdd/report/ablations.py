@@ -56,12 +56,18 @@ class Request:
         return (self.profile, steps, variant_of(cfg.to_dict(), self.profile, run.task, run.method),
                 self.episodes or cfg.eval.episodes, precision)
 
-    def missing(self, have: list, runs: list[PlannedRun] | None = None) -> list[PlannedRun]:
-        """The runs asked for (or those of ``runs``) that no measurement in ``have`` matches."""
+    def missing(self, have: list) -> list[PlannedRun]:
+        """The runs asked for that no measurement in ``have`` matches."""
         from mdd.report.tables import missing_runs
 
-        todo = missing_runs(have, self.tasks, self.schedules, self.seeds, self.bc, self.wanted)
-        return todo if runs is None else [r for r in todo if r in runs]
+        return missing_runs(have, self.tasks, self.schedules, self.seeds, self.bc, self.wanted)
+
+    def still_missing(self, have: list, run: PlannedRun) -> bool:
+        """Whether no measurement in ``have`` matches ``run`` (one of this request's)."""
+        from mdd.report.tables import missing_runs
+
+        bc = run.method == "bc"
+        return bool(missing_runs(have, [run.task], [] if bc else [run.schedule], [run.seed], bc, self.wanted))
 
 
 def request_from_args(args: argparse.Namespace) -> Request:
@@ -163,7 +169,7 @@ def run_missing(request: Request, todo: list[PlannedRun], out: Path, ledger_path
             skipped += 1
             continue
         try:
-            if not request.missing(measured(ledger_path), [run]):
+            if not request.still_missing(measured(ledger_path), run):
                 print(f"[{k}/{len(todo)}] {run.name}: measured meanwhile", flush=True)
                 continue
             task, cfg = get_task(run.task), request.config(run)
