@@ -9,7 +9,9 @@ baseline warm, change warm; with ``--rounds N`` each cache state N times, the or
 commits reversed in every other round (ABBA), so a machine that drifts slower or faster over the
 run does not favour the commit that runs last, and each cache state's ratio is pooled over rounds. "Cold" starts from empty compile caches (inductor's with its
 precompiled headers, and the one mdd's CPU kernels are built into, as on a fresh machine); "warm"
-reuses the caches its own cold run left. Both commits read one dataset, generated before any timing. With ``--quickstart``
+reuses the caches its own cold run left. Both commits read one dataset, generated before any timing.
+Each arm records the share of the machine's CPU time the hypervisor stole meanwhile (``steal``): on a
+shared cloud VM it moves a wall time by itself, so a round whose arms were stolen from unequally says so. With ``--quickstart``
 the README's main job also runs under each commit, cold. With ``--breakdown`` a probe measures,
 in one process per commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
 a second trainer in the process), an evaluation's first decision (the 1st, 2nd and 9th
@@ -124,16 +126,39 @@ def env_for(src: Path, cache: Path, data: Path, home: Path) -> dict[str, str]:
             "RAY_ADDRESS": "", "TQDM_DISABLE": "1"}
 
 
+def cpu_times() -> list[int] | None:
+    """The machine's CPU time so far, in clock ticks, by kind (/proc/stat's first line: user, nice,
+    system, idle, iowait, irq, softirq, steal, ...); None where there is no /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def steal_percent(before: list[int] | None, after: list[int] | None) -> float | None:
+    """The share of the machine's CPU time between two ``cpu_times`` that the hypervisor gave to
+    other guests (steal): on a shared cloud VM it moves a run's wall time by itself."""
+    if not before or not after or len(before) < 8:
+        return None
+    delta = [b - a for a, b in zip(before, after)]
+    busy_and_idle = sum(delta[:8])  # guest times are already counted in user and nice
+    return round(100.0 * delta[7] / busy_and_idle, 1) if busy_and_idle else None
+
+
 def run_sweep(src: Path, args: list[str], cache: Path, data: Path, home: Path, log: Path) -> dict:
-    """One mdd-sweep in a fresh folder ``home``: its wall time and what its study recorded."""
+    """One mdd-sweep in a fresh folder ``home``: its wall time, the CPU time stolen from the machine
+    meanwhile, and what its study recorded."""
     home.mkdir(parents=True)
     out = home / "sweep"
     code = "import sys; from mdd.cli import sweep_main; sys.exit(sweep_main(sys.argv[1:]))"
+    ticks = cpu_times()
     start = time.perf_counter()
     with open(log, "w") as f:
         proc = subprocess.run([sys.executable, "-c", code, *args, "--out", str(out)], cwd=home, stdout=f,
                               stderr=subprocess.STDOUT, env=env_for(src, cache, data, home))
     wall = time.perf_counter() - start
+    steal = steal_percent(ticks, cpu_times())
     if proc.returncode:
         raise SystemExit(f"mdd-sweep failed under {src.name} (exit {proc.returncode}): see {log}")
     import optuna
@@ -143,7 +168,7 @@ def run_sweep(src: Path, args: list[str], cache: Path, data: Path, home: Path, l
     trained = [t for t in study.trials if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
     return {"schedules": sorted(t.user_attrs["schedule"] for t in trained),
             "pruned": sorted(t.user_attrs["schedule"] for t in trained if t.state == optuna.trial.TrialState.PRUNED),
-            "wall_s": wall, "trained": len(trained), "trials_per_hour": 3600 * len(trained) / wall,
+            "wall_s": wall, "steal_pct": steal, "trained": len(trained), "trials_per_hour": 3600 * len(trained) / wall,
             "trial_s": sorted(round(t.user_attrs["seconds"], 1) for t in trained),
             "split_s": split(Path(t.user_attrs["work_dir"]) for t in trained),
             "scores": {t.user_attrs["schedule"]: round(t.value, 2) for t in trained if t.value is not None}}
@@ -257,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = run_sweep(src, sweep_args, cache, data, home, work / f"{label}-{cache_state}-{round_ + 1}.log")
                 results["runs"][name] = r | {"commit": commit, "round": round_ + 1}
                 print(f"{name:<19} {commit}: {r['trained']} trials in {r['wall_s']:.0f} s = {r['trials_per_hour']:.1f} "
-                      f"trials/hour; trial s {r['trial_s']}; summed over trials {r['split_s']}", flush=True)
+                      f"trials/hour; steal {r['steal_pct']}%; trial s {r['trial_s']}; summed over trials {r['split_s']}", flush=True)
     if args.quickstart:
         for label, (src, commit) in revs.items():
             cache = work / f"quickstart-caches-{commit}"
@@ -265,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
             home = work / f"quickstart-{label}"
             r = run_sweep(src, QUICKSTART, cache, data, home, work / f"quickstart-{label}.log")
             results["runs"][f"quickstart {label}"] = r | {"commit": commit}
-            print(f"quickstart {label:<8} {commit}: {r['wall_s']:.0f} s; scores {r['scores']}", flush=True)
+            print(f"quickstart {label:<8} {commit}: {r['wall_s']:.0f} s; steal {r['steal_pct']}%; scores {r['scores']}", flush=True)
     if args.breakdown:
         for label, (src, commit) in revs.items():
             results[f"breakdown {label}"] = b = probe(src, work / f"caches-{commit}", data, work / f"probe-{label}")
@@ -276,12 +301,13 @@ def main(argv: list[str] | None = None) -> int:
                 base["schedules"], base["pruned"]) != (r["schedules"], r["pruned"]):
             print(f"WARNING: {name} trained other schedules than its baseline: not the same work", flush=True)
     print()
-    print("| run | commit | trials | wall s | trials/hour | vs baseline |")
-    print("|---|---|---|---|---|---|")
+    print("| run | commit | trials | wall s | steal | trials/hour | vs baseline |")
+    print("|---|---|---|---|---|---|---|")
     for name, r in results["runs"].items():
         base = results["runs"].get(name.replace("change", "baseline"))
         ratio = f"{r['trials_per_hour'] / base['trials_per_hour']:.2f}x" if base is not None and base is not r else ""
-        print(f"| {name} | {r['commit']} | {r['trained']} | {r['wall_s']:.0f} | {r['trials_per_hour']:.1f} | {ratio} |")
+        steal = "" if r.get("steal_pct") is None else f"{r['steal_pct']:.1f}%"
+        print(f"| {name} | {r['commit']} | {r['trained']} | {r['wall_s']:.0f} | {steal} | {r['trials_per_hour']:.1f} | {ratio} |")
     if args.rounds > 1:
         results["pooled"] = pooled(results["runs"], caches)
         for state, ratio in results["pooled"].items():
