@@ -614,3 +614,15 @@ def test_two_ablations_processes_share_a_request_and_never_run_one_twice(tmp_pat
     assert "maze2d-umaze 25x31 seed 0: measured meanwhile" in printed
     assert [r["schedule"] for r in ledger.read(book)] == ["25x31", "15x31"]
     assert [r.schedule for r in request.missing(ablations.measured(book))] == ["17x31"]  # once its holder is done
+
+
+def test_an_average_cell_counts_the_seeds_measured_on_every_task():
+    def cell(seeds):
+        return tables.Cell(50.0, 1.0, 50 * len(seeds), len(seeds), [f"r{s}" for s in seeds], seed_ids=tuple(seeds))
+
+    row = tables.Row("DV", "measured", {"maze2d-large": cell([0, 1, 2, 3]), "maze2d-medium": cell([1, 2, 3]),
+                                        "maze2d-umaze": cell([0, 1, 2])}, "")
+    t = tables.Table("t", ["maze2d-large", "maze2d-medium", "maze2d-umaze", "maze2d avg"], [row])
+    t.averages()
+    avg = row.cells["maze2d avg"]
+    assert avg.seeds == 2 and avg.seed_ids == (1, 2) and "2 seeds)" in avg.text()  # seeds 1 and 2 only

@@ -161,3 +161,13 @@ def test_a_sweeps_trial_runs_stay_out_of_the_tables(tmp_path, monkeypatch):
     assert [m.run_id for m in ms] == [plain]
     dv = next(r for r in tables.build_table1(ms).rows if r.method == "DV" and r.source == "measured")
     assert dv.cells["maze2d-umaze"].mean == pytest.approx(50.0) and dv.cells["maze2d-umaze"].seeds == 1
+
+
+def test_an_average_counts_only_the_seeds_measured_on_every_task():
+    recs = [r for r in _records() if not (r["schedule"] == FOUND and r["seed"] in (2, 3) and r["task"] == "maze2d-medium")]
+    t = sweeps.table(_result(), tables.measurements(recs), top=1)
+    found = _row(t, f"sweep #1 {FOUND}", "2000 steps;")
+    assert found.cells["maze2d-large"].seeds == 3 and found.cells["maze2d-medium"].seeds == 1
+    avg = found.cells["maze2d avg"]
+    assert avg.seeds == 1 and avg.ci is None and "1 seed)" in avg.text()  # only seed 1 covers both tasks
+    assert any("no interval (fewer than 2 seeds)" in s for s in sweeps.verdicts(t))

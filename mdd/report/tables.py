@@ -44,6 +44,7 @@ class Cell:
     below_bc: bool = False
     unclean: int = 0  # runs trained by a dirty tree or an unknown commit: flagged, never hidden
     left_out: int = 0  # runs of the same row on another dataset, not pooled into this cell
+    seed_ids: tuple[int, ...] = ()  # the training seeds of its runs, where known
 
     def text(self) -> str:
         if self.published is not None:
@@ -85,8 +86,11 @@ class Table:
                 if cells and all(cells):
                     mean = sum(c.mean for c in cells) / len(cells)
                     se = math.sqrt(sum((c.se or 0.0) ** 2 for c in cells)) / len(cells)
-                    row.cells[col] = Cell(mean, se, sum(c.episodes for c in cells), max(c.seeds for c in cells),
-                                          [r for c in cells for r in c.run_ids])
+                    # an average's seeds are those measured on every task, not the best-covered task's
+                    common = set.intersection(*(set(c.seed_ids) for c in cells))
+                    seeds = len(common) if all(c.seed_ids for c in cells) else min(c.seeds for c in cells)
+                    row.cells[col] = Cell(mean, se, sum(c.episodes for c in cells), seeds,
+                                          [r for c in cells for r in c.run_ids], seed_ids=tuple(sorted(common)))
                 else:
                     row.cells[col] = None
 
@@ -295,7 +299,7 @@ def pool(ms: list[Measurement]) -> Cell | None:
     mean = sum(m.mean * max(m.episodes, 1) for m in ms) / n
     se = math.sqrt(sum((m.se * max(m.episodes, 1)) ** 2 for m in ms)) / n
     return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms], ci=_seed_interval(ms),
-                unclean=sum(not m.clean for m in ms))
+                unclean=sum(not m.clean for m in ms), seed_ids=tuple(sorted({m.seed for m in ms})))
 
 
 def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: str) -> Row:
