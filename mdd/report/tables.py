@@ -537,7 +537,8 @@ def to_markdown(table: Table) -> str:
         lines += ["", BELOW_BC_NOTE]
     if any(c is not None and c.ci for r in table.rows for c in r.cells.values()):
         lines += ["", "Measured cells: mean over runs with a 95% stratified-bootstrap interval over training seeds "
-                  "(rliable) where there are several, ± the episodes' standard error where there is one; n counts episodes."]
+                  "(rliable) where there are several, ± the episodes' standard error where there is one; n counts episodes. "
+                  "An average column is the mean of its row's task cells; its seeds are those measured on every task."]
     return "\n".join(lines) + "\n"
 
 
