@@ -146,6 +146,10 @@ def steal_percent(before: list[int] | None, after: list[int] | None) -> float | 
     return round(100.0 * delta[7] / busy_and_idle, 1) if busy_and_idle else None
 
 
+def steal_text(r: dict) -> str:
+    return "" if r.get("steal_pct") is None else f"{r['steal_pct']:.1f}%"
+
+
 def run_sweep(src: Path, args: list[str], cache: Path, data: Path, home: Path, log: Path) -> dict:
     """One mdd-sweep in a fresh folder ``home``: its wall time, the CPU time stolen from the machine
     meanwhile, and what its study recorded."""
@@ -282,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = run_sweep(src, sweep_args, cache, data, home, work / f"{label}-{cache_state}-{round_ + 1}.log")
                 results["runs"][name] = r | {"commit": commit, "round": round_ + 1}
                 print(f"{name:<19} {commit}: {r['trained']} trials in {r['wall_s']:.0f} s = {r['trials_per_hour']:.1f} "
-                      f"trials/hour; steal {r['steal_pct']}%; trial s {r['trial_s']}; summed over trials {r['split_s']}", flush=True)
+                      f"trials/hour; steal {steal_text(r) or 'unknown'}; trial s {r['trial_s']}; summed over trials {r['split_s']}", flush=True)
     if args.quickstart:
         for label, (src, commit) in revs.items():
             cache = work / f"quickstart-caches-{commit}"
@@ -290,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
             home = work / f"quickstart-{label}"
             r = run_sweep(src, QUICKSTART, cache, data, home, work / f"quickstart-{label}.log")
             results["runs"][f"quickstart {label}"] = r | {"commit": commit}
-            print(f"quickstart {label:<8} {commit}: {r['wall_s']:.0f} s; steal {r['steal_pct']}%; scores {r['scores']}", flush=True)
+            print(f"quickstart {label:<8} {commit}: {r['wall_s']:.0f} s; steal {steal_text(r) or 'unknown'}; scores {r['scores']}", flush=True)
     if args.breakdown:
         for label, (src, commit) in revs.items():
             results[f"breakdown {label}"] = b = probe(src, work / f"caches-{commit}", data, work / f"probe-{label}")
@@ -306,8 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, r in results["runs"].items():
         base = results["runs"].get(name.replace("change", "baseline"))
         ratio = f"{r['trials_per_hour'] / base['trials_per_hour']:.2f}x" if base is not None and base is not r else ""
-        steal = "" if r.get("steal_pct") is None else f"{r['steal_pct']:.1f}%"
-        print(f"| {name} | {r['commit']} | {r['trained']} | {r['wall_s']:.0f} | {steal} | {r['trials_per_hour']:.1f} | {ratio} |")
+        print(f"| {name} | {r['commit']} | {r['trained']} | {r['wall_s']:.0f} | {steal_text(r)} | {r['trials_per_hour']:.1f} | {ratio} |")
     if args.rounds > 1:
         results["pooled"] = pooled(results["runs"], caches)
         for state, ratio in results["pooled"].items():

@@ -148,7 +148,6 @@ def _average_interval(row: tables.Row, tasks: list[str], avg: str, by_id: dict) 
             m = by_id[rid]
             per_seed.setdefault(m.seed, {})[task] = m.mean
     means = [sum(v.values()) / len(tasks) for v in per_seed.values() if len(v) == len(tasks)]
-    cell.seeds = len(means)  # the seeds measured on every task, not the best-covered task's
     if len(means) >= 2:
         runs = [tables.Measurement("", "", "", "", "", 0, x, 0.0, 0) for x in means]
         cell.ci = tables._seed_interval(runs)
