@@ -321,7 +321,8 @@ def sweep_main(argv: list[str] | None = None) -> int:
 
     def body(args: argparse.Namespace) -> int:
         from mdd.config import parse_set_args, resolve
-        from mdd.sweep.runner import SweepOptions, failed_trials, format_table, ranked, run_sweep
+        from mdd.sweep.results import failed_trials, format_table, ranked
+        from mdd.sweep.runner import SweepOptions, run_sweep
         from mdd.sweep.space import space_for
         from mdd.tasks import domain_tasks
 
@@ -358,7 +359,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         study = run_sweep(opts, ensure_dataset, echo=lambda line: print(line, flush=True))
         wall = time.perf_counter() - start
-        from mdd.sweep.runner import trial_seconds
+        from mdd.sweep.results import trial_seconds
 
         trained = len(trial_seconds(study))
         print(f"\n{args.domain} sweep ({len(study.trials)} trials in the study, {trained} trained in {wall:.0f} s: "

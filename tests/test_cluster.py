@@ -14,10 +14,11 @@ from mdd.cli import resolve_dataset, sweep_main
 from mdd.data import storage
 from mdd.data.defaults import DatasetRef
 from mdd.errors import ConfigError, DatasetError
-from mdd.sweep import runner
-from mdd.sweep.runner import SweepOptions, WorkerLost, check_cluster, run_sweep
+from mdd.sweep import results, runner, workers
+from mdd.sweep.runner import SweepOptions, check_cluster, run_sweep
 from mdd.sweep.space import space_for
 from mdd.sweep.trial import ATTEMPTS_FILE, TrialSpec, run_trial
+from mdd.sweep.workers import WorkerLost
 from mdd.tasks import get_task
 
 from test_sweep import ensure, options
@@ -181,7 +182,7 @@ def test_a_schedule_lost_again_and_again_is_failed_for_good(tmp_path, monkeypatc
     dv = [t for t in study.trials if t.user_attrs.get("schedule") == "15x31"]
     assert len(dv) == 1 + runner.MAX_REQUEUES and all(t.state.name == "FAIL" for t in dv)
     assert "interrupted" not in dv[-1].user_attrs  # counted as a failure: the sweep does not loop forever
-    assert runner.failed_trials(study)[0][1] == "15x31"
+    assert results.failed_trials(study)[0][1] == "15x31"
 
 
 @pytest.mark.slow
@@ -252,7 +253,7 @@ class _Ref:
 
 
 def _executor(lose: int, lines: list):
-    ex = object.__new__(runner.RayExecutor)
+    ex = object.__new__(workers.RayExecutor)
     ex.ray, ex.echo, ex.reporter = _FakeRay(lose), lines.append, "reporter"
     ex.idle, ex.refs, ex.waiting = [_FakeWorker(ex.ray, "worker-a")], {}, []
     ex.prewarms, ex.barrier, ex.started = [], [], set()
@@ -269,8 +270,8 @@ def _poll_until_done(ex):
 def test_a_trial_whose_worker_is_lost_runs_again_on_it_after_a_pause(monkeypatch):
     """The actor Ray restarts gets the trial again (from its checkpoints) once per RETRY_DELAYS, before
     the driver ever sees WorkerLost: calls to a killed node's actors fail at once until Ray declares it dead."""
-    monkeypatch.setattr(runner, "RETRY_DELAYS", (0.0, 0.0, 0.0))
-    spec = runner.TrialSpec(number=7, schedule="15x31", tasks=[], datasets={}, profile="smoke")
+    monkeypatch.setattr(workers, "RETRY_DELAYS", (0.0, 0.0, 0.0))
+    spec = TrialSpec(number=7, schedule="15x31", tasks=[], datasets={}, profile="smoke")
     lines = []
     ex = _executor(lose=2, lines=lines)
     ex.submit(spec)

@@ -18,7 +18,7 @@ from mdd.cli import eval_main, train_main
 from mdd.config import resolve
 from mdd.data import storage
 from mdd.errors import ConfigError
-from mdd.sweep.runner import trial_device
+from mdd.sweep.workers import trial_device
 from mdd.tasks import get_task
 
 

@@ -8,7 +8,8 @@ import pytest
 
 from mdd.cli import resolve_dataset, sweep_main
 from mdd.data.defaults import DatasetRef
-from mdd.sweep.runner import SweepOptions, ranked, run_sweep
+from mdd.sweep.results import ranked
+from mdd.sweep.runner import SweepOptions, run_sweep
 from mdd.sweep.space import space_for
 from test_cli import one_line_error
 
@@ -226,13 +227,13 @@ def test_heartbeat_names_running_trials_and_their_rungs():
 
     import optuna
 
-    from mdd.sweep.runner import _Heartbeat
+    from mdd.sweep.results import Heartbeat
 
     study = optuna.create_study(direction="maximize")
     trial = study.ask()
     trial.report(5.0, 0)
     lines = []
-    beat = _Heartbeat(lines.append, every=0.0)
+    beat = Heartbeat(lines.append, every=0.0)
     beat.tick(study, {trial.number: (trial, "15x31", time.perf_counter() - 61)})
     assert lines == ["    running: trial 0 15x31 1:01 (rung 1: 5.0)"]
     # a paired pruner's trial reports every rung episode: the line shows each rung's mean
@@ -243,7 +244,7 @@ def test_heartbeat_names_running_trials_and_their_rungs():
         for step, value in episode_steps(rung, scores).items():
             paired.report(value, step)
     lines.clear()
-    _Heartbeat(lines.append, every=0.0, paired=True).tick(study, {paired.number: (paired, "5x10,20x21", time.perf_counter())})
+    Heartbeat(lines.append, every=0.0, paired=True).tick(study, {paired.number: (paired, "5x10,20x21", time.perf_counter())})
     assert lines == ["    running: trial 1 5x10,20x21 0:00 (rung 1: 25.0, rung 2: 50.0)"]
 
 
@@ -270,7 +271,7 @@ def optuna_study_of(seconds):
 
 
 def test_the_expected_remaining_time_comes_from_the_measured_trials():
-    from mdd.sweep.runner import expected_remaining
+    from mdd.sweep.results import expected_remaining
 
     study = optuna.create_study(direction="maximize")
     assert expected_remaining(study, 8, 2) == "    0 of 8 trials done"
@@ -298,7 +299,7 @@ def test_the_expected_remaining_time_comes_from_the_measured_trials():
 def test_the_ray_reporter_prunes_by_the_spaces_pruner(tmp_path, pruner, pruned):
     """The reporter actor loads the study from its storage, and optuna gives a loaded study the
     median pruner unless told otherwise: a space with `pruner: none` must never be pruned."""
-    from mdd.sweep.runner import _StorageReporter
+    from mdd.sweep.workers import _StorageReporter
 
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     study = optuna.create_study(study_name="s", storage=storage, direction="maximize", pruner=pruner)
@@ -315,7 +316,8 @@ def test_the_paired_pruner_stops_a_trial_worse_episode_by_episode_not_one_within
     """The Wilcoxon pruner compares a trial's rung episodes with the best trial's, pair by pair
     (the same episode seeds): consistently worse stops; the same up to noise goes on, though a
     rung's mean could fall either side of a median."""
-    from mdd.sweep.runner import LocalReporter, _StorageReporter, _pruner
+    from mdd.sweep.runner import LocalReporter, _pruner
+    from mdd.sweep.workers import _StorageReporter
     from mdd.sweep.space import SearchSpace
     from mdd.sweep.trial import episode_steps
 

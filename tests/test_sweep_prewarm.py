@@ -119,7 +119,7 @@ def test_a_local_cpu_sweep_builds_the_kernels_while_ray_starts(monkeypatch):
 
 
 def test_every_workers_first_trial_waits_for_the_training_prewarm_and_no_later_call_does():
-    from mdd.sweep import runner
+    from mdd.sweep import runner, workers
 
     calls = []
 
@@ -135,7 +135,7 @@ def test_every_workers_first_trial_waits_for_the_training_prewarm_and_no_later_c
         def __init__(self, name):
             self.prewarm, self.run = Method(name, "prewarm"), Method(name, "run")
 
-    ex = object.__new__(runner.RayExecutor)  # its Ray calls faked, as in test_cluster
+    ex = object.__new__(workers.RayExecutor)  # its Ray calls faked, as in test_cluster
     ex.idle, ex.refs, ex.waiting, ex.reporter = [Worker("a"), Worker("b")], {}, [], "reporter"
     ex.started = set()
     spec = _spec()

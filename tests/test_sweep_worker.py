@@ -93,7 +93,7 @@ def test_a_workers_warm_up_that_fails_still_leaves_a_worker(monkeypatch):
     """The warm-up only pre-pays a first trial's setup: an MLflow store or kernel build that fails
     there must not kill the actor (Ray would restart it forever); the trial meets the error itself."""
     from mdd import kernels, tracking
-    from mdd.sweep.runner import TrialWorker
+    from mdd.sweep.workers import TrialWorker
 
     calls = []
 
@@ -109,7 +109,7 @@ def test_a_workers_warm_up_that_fails_still_leaves_a_worker(monkeypatch):
 
 def test_a_worker_warms_up_the_mlflow_store_its_trials_log_to(tmp_path, monkeypatch):
     from mdd import tracking
-    from mdd.sweep.runner import TrialWorker
+    from mdd.sweep.workers import TrialWorker
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)

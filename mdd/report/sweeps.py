@@ -33,7 +33,7 @@ class SweepResult:
     seeds: int  # the sweep trained seeds 0..seeds-1 of every trial
     profile: str
     overrides: dict[str, str]  # config overrides of every trial (the space's and --set)
-    ranked: list[dict] = field(default_factory=list)  # mdd.sweep.runner.ranked rows, best first
+    ranked: list[dict] = field(default_factory=list)  # mdd.sweep.results.ranked rows, best first
     trials: dict[str, int] = field(default_factory=dict)  # trial counts by state
 
     def top(self, n: int) -> list[dict]:
@@ -57,7 +57,7 @@ def load(path: Path) -> SweepResult:
         raise MddError(f"{path} holds no sweep (no study.db and sweep.json)")
     import optuna
 
-    from mdd.sweep.runner import ranked
+    from mdd.sweep.results import ranked
 
     meta = json.loads((path / "sweep.json").read_text())
     study = optuna.load_study(study_name=meta["study_name"], storage=f"sqlite:///{(path / 'study.db').resolve()}")

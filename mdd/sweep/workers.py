@@ -1,0 +1,262 @@
+"""The sweep's Ray layer: the cluster, the long-lived trial workers and the reporter the study hears from.
+
+Trials run on Ray actors (``TrialWorker``), one per worker slot, each serving trial after trial in
+a process that lives as long as the sweep; ``RayExecutor`` hands them trials, waits for results and
+runs a trial again when its worker or node is lost. ``mdd.sweep.runner`` drives them.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import optuna
+
+from mdd import device as devices, tracking
+from mdd.errors import ConfigError, MddError
+from mdd.paths import data_dir, default_tracking_uri
+from mdd.sweep import prewarm
+from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
+
+RETRY_DELAYS = (10.0, 30.0, 60.0)  # seconds before a trial whose worker was lost runs again, per loss
+
+
+class WorkerLost(MddError):
+    """A trial's worker or node died and its retries are spent: the trial did not fail on its own."""
+
+
+class RayCluster:
+    """The sweep's Ray: an existing cluster (``--address`` or RAY_ADDRESS), else a local instance
+    started here (Ray's ``address="local"``, so a stale ``ray_current_cluster`` file of a cluster
+    that is gone is never joined)."""
+
+    def __init__(self, address: str | None, num_cpus: int, threads: int):
+        import ray
+
+        self.ray, self.address = ray, address or os.environ.get("RAY_ADDRESS") or None
+        env = {"MLFLOW_TRACKING_URI": default_tracking_uri(), "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": str(threads)}
+        if not self.address:  # this machine's data directory is the workers' too
+            env["MDD_DATA_DIR"] = str(data_dir())
+        kwargs: dict[str, Any] = {"runtime_env": {"env_vars": env}, "include_dashboard": False,
+                                  "log_to_driver": False, "configure_logging": False}
+        if self.address:
+            kwargs["address"] = self.address
+        else:
+            # No idle workers prestarted for the driver: the sweep's actors start their own
+            # processes (with the runtime env above), and on a small machine the prestarted ones
+            # only compete with them for the cores while they import.
+            kwargs.update(address="local", num_cpus=num_cpus,
+                          _system_config={"prestart_worker_first_driver": False, "enable_worker_prestart": False})
+        self.started_here = not ray.is_initialized()
+        try:
+            ray.init(**kwargs)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise MddError(f"cannot connect to the Ray cluster at {self.address} ({str(exc).splitlines()[0][:160]})") from None
+
+    def nodes(self) -> list[dict]:
+        return [n for n in self.ray.nodes() if n.get("Alive")]
+
+    def gpus(self) -> float:
+        return float(self.ray.cluster_resources().get("GPU", 0))
+
+    def unreached(self, path: Path) -> list[str]:
+        """The nodes on which ``path`` (a file the driver just wrote) does not exist."""
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        probe = self.ray.remote(num_cpus=0)(os.path.exists)
+        nodes = self.nodes()
+        refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                .remote(str(path)) for n in nodes]
+        return [n.get("NodeManagerAddress", n["NodeID"]) for n, seen in zip(nodes, self.ray.get(refs, timeout=120))
+                if not seen]
+
+    def shutdown(self) -> None:
+        if self.started_here:
+            self.ray.shutdown()
+
+
+def trial_device(cfg, cluster: RayCluster | None) -> tuple[str, float]:
+    """The device the trials run on and each trial's GPU share (Ray's num_gpus), from train.device
+    and train.gpus: auto is CUDA when the cluster (or, without Ray, this machine) has a GPU."""
+    spec, gpus = devices.check(cfg.train.device), cfg.train.gpus
+    if cluster is None:
+        return devices.resolve(spec), 0.0
+    have = cluster.gpus()
+    if spec == "auto":
+        spec = "cuda" if have > 0 else "cpu"
+    if spec.startswith("cuda:"):
+        raise ConfigError(f"device {spec!r}: a sweep's trials get their GPU from Ray, use --device cuda")
+    if spec == "cuda":
+        if have <= 0:
+            raise ConfigError("device 'cuda' asked for, but the Ray cluster has no GPU: use --device cpu (or auto)")
+        return spec, gpus or 1.0
+    if gpus > 0:
+        raise ConfigError(f"train.gpus={gpus} reserves GPUs for trials that run on the CPU: add --device cuda")
+    return spec, 0.0
+
+
+class RayExecutor:
+    """Trials on long-lived Ray actors, one per worker slot, each serving trial after trial.
+
+    A worker keeps its process, so the graphs torch.compile built for one trial serve the next of
+    the same shapes (training graphs, and evaluation graphs that take the weights as inputs): a new
+    shape compiles once per worker, not once per trial. (Ray's plain tasks reuse a CPU worker's
+    process too, but start a fresh one for every GPU task.) A worker whose process or node dies is
+    restarted by Ray, and its trial is run there again after a pause (``RETRY_DELAYS``; until Ray
+    has declared a killed node dead, calls to its actors fail at once), continuing from the trial's
+    checkpoints; a trial whose retries are spent comes back as WorkerLost for the driver to re-enqueue.
+    """
+
+    def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, workers: list,
+                 pruner: optuna.pruners.BasePruner, echo: Callable[[str], None] = print):
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        ray = self.ray = cluster.ray
+        self.echo = echo
+        node = ray.get_runtime_context().get_node_id()
+        # The reporter talks to the study's storage, which lives beside the driver.
+        self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
+            scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name, pruner)
+        self.idle = list(workers)  # start_workers' actors
+        self.prewarms: list = []  # mdd.sweep.prewarm's results, told once all are in
+        self.barrier: list = []  # those that every worker's first trial waits for
+        self.started: set = set()  # workers that have had their first trial
+        self.refs: dict[Any, tuple[TrialSpec, Any, int]] = {}  # in flight: ref -> (spec, its worker, losses so far)
+        self.waiting: list[tuple[float, TrialSpec, Any, int]] = []  # lost, to run again at a time
+
+    def submit(self, spec: TrialSpec) -> None:
+        if not self.idle:
+            raise MddError("no idle sweep worker: the driver submitted more trials than --workers")
+        self._call(spec, self.idle.pop(), 0)
+
+    def prewarm(self, specs: list) -> None:
+        """Start ``specs`` (mdd.sweep.prewarm.plan) on the workers. Every worker's first trial waits
+        for the training graphs (it needs them at once); the evaluation graphs are needed a rung later."""
+        self.prewarms = [handle.prewarm.remote(spec) for handle, spec in zip(self.idle, specs)]
+        self.barrier = [ref for ref, spec in zip(self.prewarms, specs) if spec is not None and spec.part == "train"]
+
+    def _call(self, spec: TrialSpec, handle, losses: int) -> None:
+        after = self.barrier if id(handle) not in self.started else []
+        self.started.add(id(handle))
+        self.refs[handle.run.remote(spec, self.reporter, *after)] = (spec, handle, losses)
+
+    def poll(self):
+        now = time.monotonic()
+        for item in [w for w in self.waiting if w[0] <= now]:
+            self.waiting.remove(item)
+            self._call(*item[1:])
+        if not self.refs:
+            if self.waiting:
+                time.sleep(min(5.0, max(0.0, min(w[0] for w in self.waiting) - now)))
+            return []
+        from ray.exceptions import RayTaskError
+
+        if self.prewarms:
+            ready, _ = self.ray.wait(self.prewarms, num_returns=len(self.prewarms), timeout=0)
+            if len(ready) == len(self.prewarms):
+                try:
+                    told = "; ".join(filter(None, self.ray.get(self.prewarms)))
+                except Exception as exc:  # a worker lost while it compiled: its trial is run again
+                    told = f"prewarm lost its worker ({exc.__class__.__name__})"
+                self.echo(f"    {told}")
+                self.prewarms = []
+        done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=5.0)
+        out = []
+        for ref in done:
+            spec, handle, losses = self.refs.pop(ref)
+            try:
+                out.append((spec.number, self.ray.get(ref)))
+            except RayTaskError as exc:  # the trial's own error
+                out.append((spec.number, getattr(exc, "cause", None) or exc))
+            except Exception as exc:  # its worker or node was lost
+                why = f"{exc.__class__.__name__}: {str(exc).splitlines()[0][:200]}"
+                if losses < len(RETRY_DELAYS):
+                    delay = RETRY_DELAYS[losses]
+                    self.echo(f"trial {spec.number:>3} {spec.schedule:<24} lost its worker ({why[:120]}): "
+                              f"running it again in {delay:.0f} s, from its checkpoints")
+                    self.waiting.append((time.monotonic() + delay, spec, handle, losses + 1))
+                    continue
+                out.append((spec.number, WorkerLost(f"{why} (lost {losses + 1} times)")))
+            self.idle.append(handle)  # a restarted actor serves the next trial as well
+        return out
+
+    def shutdown(self) -> None:
+        lost = [h for _, _, h, _ in self.waiting]
+        for handle in [*self.idle, *(h for _, h, _ in self.refs.values()), *lost, self.reporter]:
+            self.ray.kill(handle)  # on a cluster that outlives the sweep, free the workers' CPUs and GPUs
+        self.idle, self.refs, self.waiting = [], {}, []
+
+
+def start_workers(cluster: RayCluster, count: int, cpus: int, gpus: float, cpu_kernels: bool, track: bool) -> list:
+    """``count`` TrialWorker actors, each holding ``cpus`` CPUs and ``gpus`` GPUs; Ray restarts one whose process dies."""
+    worker = cluster.ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=-1, max_task_retries=0)(TrialWorker)
+    return [worker.remote(cpu_kernels, track) for _ in range(count)]
+
+
+class TrialWorker:
+    """Ray actor: runs one trial at a time in a process that lives as long as the sweep.
+
+    It is started before the driver has started its MLflow run and the first trial, and spends that
+    time on what every first trial pays otherwise (MLflow's import and store, matplotlib, mdd's CPU
+    kernels: about 5 s warm here, the kernels' build cold). A warm-up that fails only costs the
+    time: the trial does the same again and reports its own error.
+    """
+
+    def __init__(self, cpu_kernels: bool = False, track: bool = False):
+        import warnings
+
+        warnings.filterwarnings("ignore")
+        try:
+            import matplotlib.pyplot  # noqa: F401 (the trial's schedule figure)
+
+            if track:
+                tracking.client()
+            if cpu_kernels:  # trials compiled on the CPU
+                from mdd import kernels
+
+                kernels.prepare()
+        except Exception:  # noqa: BLE001 (see the docstring)
+            pass
+
+    def prewarm(self, spec: prewarm.Prewarm | None) -> str:
+        return prewarm.run(spec) if spec is not None else ""
+
+    def run(self, spec: TrialSpec, reporter_handle, *after) -> TrialResult:
+        # ``after``: the prewarms this worker's first trial waits for (Ray resolves them before the call)
+        return run_trial(spec, _ActorReporter(reporter_handle))
+
+
+class _StorageReporter:
+    """Ray actor: reports intermediate values to the study and answers should_prune."""
+
+    def __init__(self, storage_url: str, study_name: str, pruner: optuna.pruners.BasePruner):
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        # A loaded study does not keep its pruner (optuna would give it the median pruner).
+        self.study = optuna.load_study(study_name=study_name, storage=storage_url, pruner=pruner)
+        self.ids: dict[int, int] = {}
+
+    def report(self, number: int, value: float, step: int) -> bool:
+        return self.report_values(number, {step: value})
+
+    def report_values(self, number: int, values: dict[int, float]) -> bool:
+        if number not in self.ids:
+            self.ids[number] = next(t._trial_id for t in self.study.get_trials(deepcopy=False) if t.number == number)
+        trial = optuna.trial.Trial(self.study, self.ids[number])
+        for step, value in values.items():
+            trial.report(value, step)
+        return bool(trial.should_prune())
+
+
+class _ActorReporter:
+    def __init__(self, handle):
+        self.handle = handle
+
+    def report(self, number: int, value: float, step: int) -> bool:
+        return self.report_values(number, {step: value})
+
+    def report_values(self, number: int, values: dict[int, float]) -> bool:
+        import ray
+
+        return ray.get(self.handle.report_values.remote(number, values))
