@@ -149,8 +149,7 @@ def _average_interval(row: tables.Row, tasks: list[str], avg: str, by_id: dict) 
             per_seed.setdefault(m.seed, {})[task] = m.mean
     means = [sum(v.values()) / len(tasks) for v in per_seed.values() if len(v) == len(tasks)]
     if len(means) >= 2:
-        runs = [tables.Measurement("", "", "", "", "", 0, x, 0.0, 0) for x in means]
-        cell.ci = tables._seed_interval(runs)
+        cell.ci = tables.seed_interval(means)
 
 
 def verdicts(t: tables.Table) -> list[str]:

@@ -269,15 +269,15 @@ def _data_label(generator: str) -> str:
     return "generated" if generator.startswith("mdd.") else f"user ({generator})"
 
 
-def _seed_interval(ms: list[Measurement], reps: int = 2000) -> tuple[float, float] | None:
-    """95% stratified-bootstrap interval of the mean over runs (rliable; one stratum: the task)."""
-    if len(ms) < 2:
+def seed_interval(means: list[float], reps: int = 2000) -> tuple[float, float] | None:
+    """95% stratified-bootstrap interval of the mean of per-run means (rliable; one stratum: the task)."""
+    if len(means) < 2:
         return None
     import numpy as np
     from rliable import library as rly
 
     np.random.seed(0)  # rliable draws from numpy's global generator
-    per_run = np.asarray([[m.mean] for m in ms], float)
+    per_run = np.asarray([[m] for m in means], float)
     _, interval = rly.get_interval_estimates({"cell": per_run}, lambda x: np.array([x.mean()]), reps=reps)
     return float(interval["cell"][0][0]), float(interval["cell"][1][0])
 
@@ -298,7 +298,7 @@ def pool(ms: list[Measurement]) -> Cell | None:
     n = sum(max(m.episodes, 1) for m in ms)
     mean = sum(m.mean * max(m.episodes, 1) for m in ms) / n
     se = math.sqrt(sum((m.se * max(m.episodes, 1)) ** 2 for m in ms)) / n
-    return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms], ci=_seed_interval(ms),
+    return Cell(mean, se, sum(m.episodes for m in ms), len(ms), [m.run_id for m in ms], ci=seed_interval([m.mean for m in ms]),
                 unclean=sum(not m.clean for m in ms), seed_ids=tuple(sorted({m.seed for m in ms})))
 
 
