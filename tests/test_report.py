@@ -199,16 +199,37 @@ def test_a_domains_score_figure_shows_the_dv_group_that_covers_the_most_tasks(tm
     records = [rec("old", "maze2d-medium", 40.0, 2),
                *(rec(f"{t}-{s}", t, m, 3, schedule=s) for t in ("maze2d-umaze", "maze2d-large")
                  for s, m in (("15x31", 50.0), ("5x10,20x21", 60.0)))]
+    # a variant measured on one schedule only, which sorts after the plain group
+    records.append({**rec("offset", "maze2d-umaze", 90.0, 3, schedule="22x31"), "variant": "planner.time_embedding=offset"})
     for r in records:
         r["id"] = f"{r['id'].split('@')[0]}-{r['task']}@100"
     ms = tables.measurements(records)
-    titles = []
+    titles, shown = [], []
     monkeypatch.setattr(figures, "score_intervals", lambda scores, path, title, **kw: titles.append((title, sorted(scores))) or [])
-    monkeypatch.setattr(figures, "schedule_diagram", lambda *a, **kw: [])
+    monkeypatch.setattr(figures, "schedule_diagram", lambda schedules, *a, **kw: shown.append(dict(schedules)) or [])
     build._figures(ms, tables.build_table1(ms), tables.build_table2(ms), tmp_path, [])
     title, rows = next(t for t in titles if t[0].startswith("maze2d"))
     assert "maze2d-large" in title and "maze2d-umaze" in title and "maze2d-medium" not in title
-    assert any(r.startswith("MDD") for r in rows) and all("recipe 3" in r for r in rows)
+    assert any(r.startswith("MDD") for r in rows) and all("recipe 3" in r and "offset" not in r for r in rows)
+    # the schedule figure's "best measured" is that of the score figure's DV group, not the variant's
+    assert {"DV": "15x31", "best measured": "5x10,20x21"} in shown
+
+
+def test_the_schedule_figure_falls_back_to_another_groups_best_where_the_dv_groups_has_none(tmp_path, monkeypatch):
+    from mdd.report import build, figures
+
+    def rec(run, task, schedule, steps):
+        return {**_record(run, 50.0, recipe=3, schedule=schedule), "task": task, "id": f"{run}-{task}@{steps}",
+                "steps": steps, "planned_steps": steps}
+
+    records = [rec("dv", t, "15x31", 100) for t in ("maze2d-umaze", "maze2d-large")]  # the score figure's DV group
+    records += [rec("dv", "maze2d-umaze", "15x31", 50), rec("mdd", "maze2d-umaze", "5x10,20x21", 50)]
+    ms = tables.measurements(records)
+    shown = []
+    monkeypatch.setattr(figures, "score_intervals", lambda *a, **kw: [])
+    monkeypatch.setattr(figures, "schedule_diagram", lambda schedules, *a, **kw: shown.append(dict(schedules)) or [])
+    build._figures(ms, tables.build_table1(ms), tables.build_table2(ms), tmp_path, [])
+    assert {"DV": "15x31", "best measured": "5x10,20x21"} in shown
 
 
 def test_score_figure_with_bootstrap_intervals(tmp_path):

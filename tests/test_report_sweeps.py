@@ -72,6 +72,11 @@ def test_a_sweeps_best_is_compared_at_seeds_it_never_trained():
     # the offset run against the same schedule without it
     assert any(s.startswith(f"- sweep #1 {FOUND} (generated data, cpu profile, 2000 steps, planner.time_embedding=offset")
                and "30.0 vs 62.0 (-32.0); no interval" in s for s in said)
+    # once per pair: the plain row is not compared back with the variant
+    assert not [s for s in said if "2000 steps; recipe 3; bf16) against" in s and "offset" in s]
+    # a variant block without DV is compared with the DV of the block above, which it names
+    assert any("time_embedding=offset" in s.split(" against ")[0] and " against DV 15x31 (generated data" in s
+               and "30.0 vs 42.0 (-12.0)" in s for s in said)
 
 
 def test_a_sweep_report_is_rebuilt_from_its_snapshot(tmp_path, monkeypatch):
@@ -171,3 +176,14 @@ def test_an_average_counts_only_the_seeds_measured_on_every_task():
     avg = found.cells["maze2d avg"]
     assert avg.seeds == 1 and avg.ci is None and "1 seed)" in avg.text()  # only seed 1 covers both tasks
     assert any("no interval (fewer than 2 seeds)" in s for s in sweeps.verdicts(t))
+
+
+def test_a_variant_measured_on_no_ablation_or_mdd_schedule_adds_no_block_to_table2():
+    """Table 2 holds DV-J strides and MDD's row; an offset run of a stride outside its J gets no block
+    of dashes there (it is the sweep table's row)."""
+    recs = [_rec(t, "15x31", 1, 40.0) for t in TASKS] + [_rec(t, "22x31", s, 30.0, variant="planner.time_embedding=offset")
+                                                       for t in TASKS for s in (1, 2)]
+    t2 = tables.build_table2(tables.measurements(recs))["maze2d"]
+    measured = [r for r in t2.rows if r.source == "measured"]
+    assert measured and not [r for r in measured if "offset" in r.note]
+    assert [r.method for r in measured if r.method != "BC"] == ["DV-15", "MDD"]

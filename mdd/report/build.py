@@ -63,13 +63,15 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
         dv_label = f"DV-{tasks[0].dv_stride}"  # Table 2's DV-J rows, less the one that is Table 1's DV
         rows += [r for r in (t2[domain].rows if domain in t2 else []) if r.source == "measured"
                  and r.method.startswith("DV-") and r.method != dv_label and any(r.cells.get(n) for n in names)]
-        for row in rows:
-            if row.method == "best schedule" and domain in row.schedules:
-                schedules["best measured"] = row.schedules[domain]
         # The bootstrap needs the same tasks in every row: those of the DV row that covers the most
         # of the domain's tasks, the later (newer) of equals (else the first row).
         dv_rows = reversed([r for r in rows if r.method == "DV"])  # max keeps the first of equals
         base = max(dv_rows, key=lambda r: sum(bool(r.cells.get(n)) for n in names), default=rows[0] if rows else None)
+        # the best of the base row's group where it has one (not of whichever variant sorts last)
+        best = [r for r in rows if r.method == "best schedule" and domain in r.schedules]
+        best = [r for r in best if base is not None and r.group == base.group] or best
+        if best:
+            schedules["best measured"] = best[-1].schedules[domain]
         common = [n for n in names if base is not None and base.cells.get(n)]
         kept = [r for r in rows if common and all(r.cells.get(n) for n in common)]
         # Seeds are the bootstrap's runs when every row has two or more per task, else episodes are.

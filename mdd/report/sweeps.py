@@ -160,14 +160,18 @@ def verdicts(t: tables.Table) -> list[str]:
     blocks: dict[str, list[tables.Row]] = {}
     for row in t.rows:
         blocks.setdefault(row.group, []).append(row)
+    earlier: list[tables.Row] = []  # the rows of the blocks above: a variant is compared with them once
     for group, rows in blocks.items():
         for r in (r for r in rows if r.method.startswith("sweep #")):
             a = r.cells.get(avg)
             if a is None:
                 continue
-            # DV and the hand-picked in its block, and the same schedule in the other blocks (another variant)
-            others = [(o, "") for o in rows if o.method.startswith(("DV ", "hand-picked"))]
-            others += [(o, f" ({o.group})") for g, os in blocks.items() if g != group for o in os if o.method == r.method]
+            # DV and the hand-picked in its block, else those of the blocks above (e.g. a
+            # planner.time_embedding=offset block holds the best schedule alone), and the same
+            # schedule in the blocks above
+            baselines = [(o, "") for o in rows if o.method.startswith(("DV ", "hand-picked"))]
+            baselines = baselines or [(o, f" ({o.group})") for o in earlier if o.method.startswith(("DV ", "hand-picked"))]
+            others = baselines + [(o, f" ({o.group})") for o in earlier if o.method == r.method]
             if not others:
                 lines.append(f"- {r.method} ({group}): {a.mean:.1f}; nothing else measured in this block")
             for o, where in others:
@@ -181,6 +185,7 @@ def verdicts(t: tables.Table) -> list[str]:
                     apart = "no interval (fewer than 2 seeds)"
                 lines.append(f"- {r.method} ({group}) against {o.method}{where}: {a.mean:.1f} vs {b.mean:.1f} "
                              f"({a.mean - b.mean:+.1f}); {apart}")
+        earlier += rows
     return lines
 
 

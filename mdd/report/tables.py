@@ -455,6 +455,8 @@ def build_table2(ms: list[Measurement]) -> dict[str, Table]:
             mdd_schedule = paper or best_schedule(_mixed(group), domain)
             group_rows.append(_measured_row("MDD", [m for m in group if m.schedule == mdd_schedule], columns,
                                             f"{note}; {mdd_schedule or 'no schedule measured'}"))
+            if not any(any(row.cells.values()) for row in group_rows):
+                continue  # e.g. a variant measured only on a schedule that is neither a DV-J nor MDD's
             for row in group_rows:
                 row.group = note
             bc = _bc_row(dom, key, columns)
