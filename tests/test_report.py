@@ -210,7 +210,8 @@ def test_a_domains_score_figure_shows_the_dv_group_that_covers_the_most_tasks(tm
     build._figures(ms, tables.build_table1(ms), tables.build_table2(ms), tmp_path, [])
     title, rows = next(t for t in titles if t[0].startswith("maze2d"))
     assert "maze2d-large" in title and "maze2d-umaze" in title and "maze2d-medium" not in title
-    assert any(r.startswith("MDD") for r in rows) and all("recipe 3" in r and "offset" not in r for r in rows)
+    # the rows' shared settings go to the title, each label keeps what sets it apart
+    assert any(r.startswith("MDD") for r in rows) and "recipe 3" in title and not any("offset" in r for r in rows)
     # the schedule figure's "best measured" is that of the score figure's DV group, not the variant's
     assert {"DV": "15x31", "best measured": "5x10,20x21"} in shown
 

@@ -187,3 +187,14 @@ def test_a_variant_measured_on_no_ablation_or_mdd_schedule_adds_no_block_to_tabl
     measured = [r for r in t2.rows if r.source == "measured"]
     assert measured and not [r for r in measured if "offset" in r.note]
     assert [r.method for r in measured if r.method != "BC"] == ["DV-15", "MDD"]
+
+
+def test_figure_labels_keep_only_what_sets_a_row_apart():
+    plain, offset = "generated data, cpu profile, 2000 steps; recipe 3; bf16", \
+        "generated data, cpu profile, 2000 steps, planner.time_embedding=offset; recipe 3; bf16"
+    labels, shared = tables.row_labels([("DV 15x31", plain), (f"sweep #1 {FOUND}", offset)])
+    assert labels == ["DV 15x31", f"sweep #1 {FOUND} (planner.time_embedding=offset)"]
+    assert shared == "generated data, cpu profile, 2000 steps, recipe 3, bf16"
+    # one group: the method alone; a label that would repeat keeps its whole note
+    assert tables.row_labels([("DV", plain), ("BC", plain)]) == (["DV", "BC"], shared)
+    assert tables.row_labels([("DV", plain), ("DV", plain)])[0] == [f"DV ({plain})"] * 2

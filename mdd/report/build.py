@@ -76,7 +76,7 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
         kept = [r for r in rows if common and all(r.cells.get(n) for n in common)]
         # Seeds are the bootstrap's runs when every row has two or more per task, else episodes are.
         by_seed = bool(kept) and all(len(r.cells[n].run_ids) >= 2 for r in kept for n in common)
-        per_row: dict[str, dict[str, list[float]]] = {}
+        shown: list[tuple[tables.Row, dict[str, list[float]]]] = []
         seen: set[tuple[str, ...]] = set()
         for row in kept:
             runs = tuple(sorted(rid for n in common for rid in row.cells[n].run_ids))
@@ -85,11 +85,12 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
             seen.add(runs)
             scores = {n: (seed_means if by_seed else episode_scores)(row.cells[n].run_ids) for n in common}
             if all(scores.values()):
-                per_row[f"{row.method} ({row.group})"] = scores
-        if per_row:
+                shown.append((row, scores))
+        if shown:
+            labels, shared = tables.row_labels([(row.method, row.group) for row, _ in shown])
             unit = "training seeds" if by_seed else "episodes"
-            out += figures.score_intervals(per_row, work / f"scores-{domain}",
-                                           f"{domain} ({', '.join(common)}; runs = {unit})")
+            out += figures.score_intervals(dict(zip(labels, (scores for _, scores in shown))), work / f"scores-{domain}",
+                                           f"{domain} ({', '.join(common)}; runs = {unit})" + (f"\n{shared}" if shared else ""))
         out += figures.schedule_diagram(schedules, work / f"schedules-{domain}", title=f"{domain} schedules")
     import optuna
 
@@ -122,11 +123,11 @@ def _sweep_reports(results: list[sweeps.SweepResult], measured: list[tables.Meas
         if with_figures:
             out += figures.schedule_diagram(sweeps.schedules_shown(result, t, top), work / f"sweep-{result.name}-schedules",
                                             title=f"sweep {result.name}: its best {top} beside DV and the hand-picked")
-            rows = sweeps.figure_rows(t, measured)
+            rows, shared = sweeps.figure_rows(t, measured)
             if rows:
                 out += figures.score_intervals(rows, work / f"sweep-{result.name}-scores",
                                                f"sweep {result.name} ({', '.join(result.tasks)}; runs = training seeds "
-                                               f"the sweep never used)")
+                                               f"the sweep never used)" + (f"\n{shared}" if shared else ""))
     return markdown, out
 
 

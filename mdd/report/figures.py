@@ -79,18 +79,19 @@ def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path,
     point, interval = rly.get_interval_estimates(
         matrices, lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]), reps=reps)
     labels = list(matrices)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 0.6 + 0.45 * len(labels)), sharey=True)
+    width = 6 + 0.065 * max(len(label) for label in labels)  # room for the labels beside two panels
+    fig, axes = plt.subplots(1, 2, figsize=(width, 1.2 + 0.45 * len(labels)), sharey=True)
     for k, (ax, name) in enumerate(zip(axes, ("Mean", "IQM"))):
         for row, label in enumerate(labels):
             lo, hi = interval[label][0][k], interval[label][1][k]
             ax.barh(row, hi - lo, left=lo, height=0.6, alpha=0.6)
             ax.plot([point[label][k]] * 2, [row - 0.3, row + 0.3], color="k", lw=1.5)
         ax.set_title(name)
-        ax.set_xlabel("normalized score")
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(labels)), labels)
     axes[0].invert_yaxis()
-    fig.suptitle(f"{title}: 95% stratified-bootstrap CIs ({reps} resamples)", y=1.0 + 0.25 / (1 + len(labels)))
+    fig.supxlabel("normalized score")
+    fig.suptitle(f"{title}\n95% stratified-bootstrap CIs ({reps} resamples)")
     fig.tight_layout()
     return _save(fig, path)
 

@@ -211,16 +211,20 @@ def _overrides(result: SweepResult) -> str:
     return " ".join(f"{k}={v}" for k, v in sorted(result.overrides.items())) or "none"
 
 
-def figure_rows(t: tables.Table, ms: list[tables.Measurement]) -> dict[str, dict[str, list[float]]]:
-    """Row label -> task -> the seeds' mean scores, for the score figure (rows on every task)."""
+def figure_rows(t: tables.Table, ms: list[tables.Measurement]) -> tuple[dict[str, dict[str, list[float]]], str]:
+    """Row label -> task -> the seeds' mean scores, for the score figure (rows on every task, each
+    set of runs once: BC closes every block), and the settings every row shares."""
     by_id = {m.run_id: m for m in ms}
     tasks = [c for c in t.columns if not c.endswith(" avg")]
-    out = {}
+    rows, seen = [], set()
     for row in t.rows:
-        if all(row.cells.get(c) for c in tasks):
-            label = row.method if len({r.group for r in t.rows}) == 1 else f"{row.method} ({row.group})"
-            out[label] = {c: [by_id[rid].mean for rid in row.cells[c].run_ids] for c in tasks}
-    return out
+        runs = tuple(sorted(rid for c in tasks if row.cells.get(c) for rid in row.cells[c].run_ids))
+        if all(row.cells.get(c) for c in tasks) and runs not in seen:
+            seen.add(runs)
+            rows.append(row)
+    labels, shared = tables.row_labels([(row.method, row.group) for row in rows])
+    return {label: {c: [by_id[rid].mean for rid in row.cells[c].run_ids] for c in tasks}
+            for label, row in zip(labels, rows)}, shared
 
 
 def schedules_shown(result: SweepResult, t: tables.Table, top: int) -> dict[str, str]:

@@ -310,6 +310,20 @@ def _measured_row(method: str, ms: list[Measurement], columns: list[str], note: 
 Key = tuple[str, str, int, str, str, str]  # profile, data kind, training steps, variant, recipe, precision
 
 
+def row_labels(rows: list[tuple[str, str]]) -> tuple[list[str], str]:
+    """Short labels for (method, group note) rows: each method with only what sets its group apart
+    from the others (e.g. "planner.time_embedding=offset"), and what all the groups share."""
+    parts = [[p.strip() for chunk in group.split(";") for p in chunk.split(",") if p.strip()] for _, group in rows]
+    shared = [p for p in parts[0] if all(p in ps for ps in parts)] if parts else []
+    labels = []
+    for (method, _), ps in zip(rows, parts):
+        own = [p for p in ps if p not in shared]
+        labels.append(f"{method} ({', '.join(own)})" if own else method)
+    if len(set(labels)) < len(labels):  # the same method twice in one group: keep every note whole
+        return [f"{method} ({group})" for method, group in rows], ""
+    return labels, ", ".join(shared)
+
+
 def _groups(ms: list[Measurement]) -> dict[Key, list[Measurement]]:
     """Planner runs comparable enough to share a row: same profile, data kind, training length,
     variant, recipe (the code's computation version) and precision. Within a row, a cell pools only
