@@ -422,7 +422,8 @@ def report_main(argv: list[str] | None = None) -> int:
     abl.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default: the profile's)")
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
     abl.add_argument("--out", type=Path, default=Path("runs") / "ablations",
-                     help="run folders, OUT/TASK/SCHEDULE/seedN (default: runs/ablations); an unfinished one resumes, "
+                     help="run folders, OUT/TASK/SCHEDULE/HASH/seedN, HASH that of the run's settings (the ledger's "
+                          "config_hash; default: runs/ablations); an unfinished one resumes, "
                           "and processes given the same request share its runs (each claims a run under a lock)")
     abl.add_argument("--dry-run", action="store_true", help="list what is missing and stop")
     abl.add_argument("--ledger", type=Path, default=None,

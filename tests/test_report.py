@@ -617,8 +617,8 @@ def test_two_ablations_processes_share_a_request_and_never_run_one_twice(tmp_pat
     monkeypatch.setattr(evaluate, "evaluate", lambda folder, episodes, **k: SimpleNamespace(
         normalized_mean=50.0, normalized_se=1.0, episodes=episodes, seconds=1.0, folder=folder))
     monkeypatch.setattr(ledger, "record_from_run", lambda folder, res: _record(
-        folder.parent.name, 50.0, schedule=folder.parent.name.replace("_", ","), precision="fp32"))
-    held = ablations.run_dir(out, todo[1])
+        folder.parent.parent.name, 50.0, schedule=folder.parent.parent.name.replace("_", ","), precision="fp32"))
+    held = ablations.run_dir(out, todo[1], request)
     held.mkdir(parents=True)
     holder = subprocess.Popen([sys.executable, "-c", "import sys; from filelock import FileLock; "
                                f"lock = FileLock({str(held / ablations.LOCK_NAME)!r}); lock.acquire(); "
@@ -636,6 +636,26 @@ def test_two_ablations_processes_share_a_request_and_never_run_one_twice(tmp_pat
     assert "maze2d-umaze 25x31 seed 0: measured meanwhile" in printed
     assert [r["schedule"] for r in ledger.read(book)] == ["25x31", "15x31"]
     assert [r.schedule for r in request.missing(ablations.measured(book))] == ["17x31"]  # once its holder is done
+
+
+def test_an_ablations_run_of_other_settings_gets_its_own_folder(tmp_path):
+    """The folder names the settings: a 10,000-step or offset request never resumes (and so never
+    re-measures) the checkpoint of a 2,000-step run of the same task, schedule and seed."""
+    from mdd.report import ablations, ledger
+
+    def request(**overrides):
+        return ablations.Request("maze2d", "cpu", ["maze2d-large"], ["22x31"], range(1, 2), False,
+                                 {"train.steps": 2000, **overrides}, episodes=50)
+
+    base = request()
+    (run,) = base.missing([])
+    folder = ablations.run_dir(tmp_path, run, base)
+    assert folder.parent.name == ledger.config_hash(base.config(run).to_dict()) and folder.name == "seed1"
+    assert folder.parent.parent == tmp_path / "maze2d-large" / "22x31"
+    others = [request(**{"train.steps": 10000}), request(**{"planner.time_embedding": "offset"})]
+    assert len({folder, *(ablations.run_dir(tmp_path, run, r) for r in others)}) == 3
+    # execution settings compute the same run: its folder, so it resumes there
+    assert ablations.run_dir(tmp_path, run, request(**{"train.threads": 1, "plan.num_envs": 50})) == folder
 
 
 def test_an_average_cell_counts_the_seeds_measured_on_every_task():

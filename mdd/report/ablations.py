@@ -141,8 +141,13 @@ def measured(ledger_path: Path | None) -> list:
         return []  # no store yet: everything is missing
 
 
-def run_dir(out: Path, run: PlannedRun) -> Path:
-    return out / run.task / (run.schedule.replace(",", "_") or run.method) / f"seed{run.seed}"
+def run_dir(out: Path, run: PlannedRun, request: Request) -> Path:
+    """OUT/TASK/SCHEDULE/HASH/seedN, HASH the ledger's hash of what the run's config computes: a
+    request with other settings (steps, a variant) never resumes this one's checkpoint."""
+    from mdd.report.ledger import config_hash
+
+    setting = config_hash(request.config(run).to_dict())
+    return out / run.task / (run.schedule.replace(",", "_") or run.method) / setting / f"seed{run.seed}"
 
 
 def run_missing(request: Request, todo: list[PlannedRun], out: Path, ledger_path: Path | None,
@@ -159,7 +164,7 @@ def run_missing(request: Request, todo: list[PlannedRun], out: Path, ledger_path
 
     done = skipped = 0
     for k, run in enumerate(todo, 1):
-        folder = run_dir(out, run)
+        folder = run_dir(out, run, request)
         folder.mkdir(parents=True, exist_ok=True)
         lock = FileLock(str(folder / LOCK_NAME))
         try:
