@@ -73,16 +73,11 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
         if best:
             schedules["best measured"] = best[-1].schedules[domain]
         common = [n for n in names if base is not None and base.cells.get(n)]
-        kept = [r for r in rows if common and all(r.cells.get(n) for n in common)]
+        kept = tables.distinct_runs(rows, common)
         # Seeds are the bootstrap's runs when every row has two or more per task, else episodes are.
         by_seed = bool(kept) and all(len(r.cells[n].run_ids) >= 2 for r in kept for n in common)
         shown: list[tuple[tables.Row, dict[str, list[float]]]] = []
-        seen: set[tuple[str, ...]] = set()
         for row in kept:
-            runs = tuple(sorted(rid for n in common for rid in row.cells[n].run_ids))
-            if runs in seen:  # the same runs under another label (BC per group, best = MDD)
-                continue
-            seen.add(runs)
             scores = {n: (seed_means if by_seed else episode_scores)(row.cells[n].run_ids) for n in common}
             if all(scores.values()):
                 shown.append((row, scores))

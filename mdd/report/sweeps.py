@@ -216,12 +216,7 @@ def figure_rows(t: tables.Table, ms: list[tables.Measurement]) -> tuple[dict[str
     set of runs once: BC closes every block), and the settings every row shares."""
     by_id = {m.run_id: m for m in ms}
     tasks = [c for c in t.columns if not c.endswith(" avg")]
-    rows, seen = [], set()
-    for row in t.rows:
-        runs = tuple(sorted(rid for c in tasks if row.cells.get(c) for rid in row.cells[c].run_ids))
-        if all(row.cells.get(c) for c in tasks) and runs not in seen:
-            seen.add(runs)
-            rows.append(row)
+    rows = tables.distinct_runs(t.rows, tasks)
     labels, shared = tables.row_labels([(row.method, row.group) for row in rows])
     return {label: {c: [by_id[rid].mean for rid in row.cells[c].run_ids] for c in tasks}
             for label, row in zip(labels, rows)}, shared

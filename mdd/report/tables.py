@@ -324,6 +324,18 @@ def row_labels(rows: list[tuple[str, str]]) -> tuple[list[str], str]:
     return labels, ", ".join(shared)
 
 
+def distinct_runs(rows: list[Row], tasks: list[str]) -> list[Row]:
+    """The rows measured on every one of ``tasks``, each set of runs once (BC closes every block;
+    the best schedule may be MDD's row again)."""
+    out, seen = [], set()
+    for row in rows:
+        runs = tuple(sorted(rid for c in tasks if row.cells.get(c) for rid in row.cells[c].run_ids))
+        if tasks and all(row.cells.get(c) for c in tasks) and runs not in seen:
+            seen.add(runs)
+            out.append(row)
+    return out
+
+
 def _groups(ms: list[Measurement]) -> dict[Key, list[Measurement]]:
     """Planner runs comparable enough to share a row: same profile, data kind, training length,
     variant, recipe (the code's computation version) and precision. Within a row, a cell pools only
