@@ -324,7 +324,8 @@ def test_ablations_runs_what_is_missing_then_nothing(tmp_path, monkeypatch, caps
     for schedule in ("5x31", "6x31", "4x31", "4x10,6x21"):
         for task in ("kitchen-partial", "kitchen-mixed"):
             assert f"{task} {schedule} seed 0: normalized" in out
-    assert (tmp_path / "runs" / "kitchen-mixed" / "4x10_6x21" / "seed0" / "checkpoint.pt").exists()
+    # one folder per setting (its config hash) under each task and schedule
+    assert len(list((tmp_path / "runs" / "kitchen-mixed" / "4x10_6x21").glob("*/seed0/checkpoint.pt"))) == 1
     assert report_main(args) == 0
     assert "the tables have every run asked for" in capsys.readouterr().out
     t2 = tables.build_table2(tables.measured_runs(f"sqlite:///{tmp_path / 'abl.db'}"))["kitchen"]
