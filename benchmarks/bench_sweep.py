@@ -7,7 +7,8 @@ commit's scores; a commit whose Ray reporter ignored the space's pruner, as ever
 fix did, is patched in its scratch worktree to honour it), in this order: baseline cold, change cold,
 baseline warm, change warm; with ``--rounds N`` each cache state N times, the order of the two
 commits reversed in every other round (ABBA), so a machine that drifts slower or faster over the
-run does not favour the commit that runs last, and each cache state's ratio is pooled over rounds. "Cold" starts from empty compile caches (inductor's with its
+run does not favour the commit that runs last, and each cache state's ratio is pooled over rounds
+(``--change-first`` starts with the change, to complete an earlier run's round in the other order). "Cold" starts from empty compile caches (inductor's with its
 precompiled headers, and the one mdd's CPU kernels are built into, as on a fresh machine); "warm"
 reuses the caches its own cold run left. Both commits read one dataset, generated before any timing.
 Each arm records the share of the machine's CPU time the hypervisor stole meanwhile (``steal``): on a
@@ -209,6 +210,13 @@ def machine() -> str:
     return described()
 
 
+def arm_order(revs: dict, round_: int, change_first: bool = False) -> list:
+    """The (label, source) pairs of one round in the order they run: ABBA over rounds, starting with
+    the baseline unless ``change_first``."""
+    items = list(revs.items())
+    return items if (round_ + change_first) % 2 == 0 else items[::-1]
+
+
 def pooled(runs: dict, caches: list[str]) -> dict:
     """Per cache state: both commits' walls summed over rounds (the same trials in each), their ratio,
     and each round's own ratio."""
@@ -236,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--caches", default="cold,warm", help="which cache states to run the sweep in, in order (none: skip it)")
     p.add_argument("--rounds", type=int, default=1,
                    help="runs of each cache state per commit, the commits' order reversed every other round")
+    p.add_argument("--change-first", action="store_true",
+                   help="start every cache state with the change (to reverse an earlier run's order)")
     p.add_argument("--pruning", action="store_true",
                    help="keep the space's pruner (then the commits' trials may do different work)")
     p.add_argument("--quickstart", action="store_true", help="also time the README's main job, cold, under each")
@@ -276,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                      "patched_reporter": patched}
     for cache_state in caches:
         for round_ in range(args.rounds):
-            order = list(revs.items()) if round_ % 2 == 0 else list(revs.items())[::-1]
+            order = arm_order(revs, round_, args.change_first)
             for label, (src, commit) in order:
                 cache = work / f"caches-{commit}"
                 if cache_state == "cold":

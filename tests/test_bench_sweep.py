@@ -41,3 +41,10 @@ def test_pooled_sums_each_commits_walls_over_complete_rounds_only(bench):
     assert got["cold"]["baseline_s"] == 1050.0 and got["cold"]["change_s"] == 700.0
     assert got["cold"]["speedup"] == pytest.approx(1.5)
     assert got["cold"]["rounds"] == pytest.approx([1.5, 1.5])
+
+
+def test_rounds_alternate_the_commits_order_and_change_first_reverses_it(bench):
+    revs = {"baseline": "b", "change": "c"}
+    labels = lambda round_, first=False: [label for label, _ in bench.arm_order(revs, round_, first)]
+    assert [labels(r) for r in range(3)] == [["baseline", "change"], ["change", "baseline"], ["baseline", "change"]]
+    assert [labels(r, True) for r in range(2)] == [["change", "baseline"], ["baseline", "change"]]
