@@ -619,7 +619,7 @@ def test_two_ablations_processes_share_a_request_and_never_run_one_twice(tmp_pat
         normalized_mean=50.0, normalized_se=1.0, episodes=episodes, seconds=1.0, folder=folder))
     monkeypatch.setattr(ledger, "record_from_run", lambda folder, res: _record(
         folder.parent.parent.name, 50.0, schedule=folder.parent.parent.name.replace("_", ","), precision="fp32"))
-    held = ablations.run_dir(out, todo[1], request)
+    held = ablations.run_dir(out, todo[1], request.config(todo[1]))
     held.mkdir(parents=True)
     holder = subprocess.Popen([sys.executable, "-c", "import sys; from filelock import FileLock; "
                                f"lock = FileLock({str(held / ablations.LOCK_NAME)!r}); lock.acquire(); "
@@ -650,13 +650,14 @@ def test_an_ablations_run_of_other_settings_gets_its_own_folder(tmp_path):
 
     base = request()
     (run,) = base.missing([])
-    folder = ablations.run_dir(tmp_path, run, base)
+    folder = ablations.run_dir(tmp_path, run, base.config(run))
     assert folder.parent.name == ledger.config_hash(base.config(run).to_dict()) and folder.name == "seed1"
     assert folder.parent.parent == tmp_path / "maze2d-large" / "22x31"
     others = [request(**{"train.steps": 10000}), request(**{"planner.time_embedding": "offset"})]
-    assert len({folder, *(ablations.run_dir(tmp_path, run, r) for r in others)}) == 3
+    assert len({folder, *(ablations.run_dir(tmp_path, run, r.config(run)) for r in others)}) == 3
     # execution settings compute the same run: its folder, so it resumes there
-    assert ablations.run_dir(tmp_path, run, request(**{"train.threads": 1, "plan.num_envs": 50})) == folder
+    same = request(**{"train.threads": 1, "plan.num_envs": 50})
+    assert ablations.run_dir(tmp_path, run, same.config(run)) == folder
 
 
 def test_an_average_cell_counts_the_seeds_measured_on_every_task():

@@ -141,12 +141,13 @@ def measured(ledger_path: Path | None) -> list:
         return []  # no store yet: everything is missing
 
 
-def run_dir(out: Path, run: PlannedRun, request: Request) -> Path:
-    """OUT/TASK/SCHEDULE/HASH/seedN, HASH the ledger's hash of what the run's config computes: a
-    request with other settings (steps, a variant) never resumes this one's checkpoint."""
+def run_dir(out: Path, run: PlannedRun, cfg) -> Path:
+    """OUT/TASK/SCHEDULE/HASH/seedN, HASH the ledger's hash of what the run's config ``cfg``
+    (``Request.config``) computes: a request with other settings (steps, a variant) never resumes
+    this one's checkpoint."""
     from mdd.report.ledger import config_hash
 
-    setting = config_hash(request.config(run).to_dict())
+    setting = config_hash(cfg.to_dict())
     return out / run.task / (run.schedule.replace(",", "_") or run.method) / setting / f"seed{run.seed}"
 
 
@@ -164,7 +165,8 @@ def run_missing(request: Request, todo: list[PlannedRun], out: Path, ledger_path
 
     done = skipped = 0
     for k, run in enumerate(todo, 1):
-        folder = run_dir(out, run, request)
+        task, cfg = get_task(run.task), request.config(run)
+        folder = run_dir(out, run, cfg)
         folder.mkdir(parents=True, exist_ok=True)
         lock = FileLock(str(folder / LOCK_NAME))
         try:
@@ -177,7 +179,6 @@ def run_missing(request: Request, todo: list[PlannedRun], out: Path, ledger_path
             if not request.still_missing(measured(ledger_path), run):
                 print(f"[{k}/{len(todo)}] {run.name}: measured meanwhile", flush=True)
                 continue
-            task, cfg = get_task(run.task), request.config(run)
             dataset, source = defaults.default_dataset(task, cfg.data.size or None, 0, progress, None)
             schedule = task.validate_schedule(run.schedule or str(task.dv_schedule))
             train(task, schedule, cfg, dataset, folder, resume=(folder / checkpoint.NAME).exists(),
