@@ -8,14 +8,15 @@ fix did, is patched in its scratch worktree to honour it), in this order: baseli
 baseline warm, change warm; with ``--rounds N`` each cache state N times, the order of the two
 commits reversed in every other round (ABBA), so a machine that drifts slower or faster over the
 run does not favour the commit that runs last, and each cache state's ratio is pooled over rounds
-(``--change-first`` starts with the change, to complete an earlier run's round in the other order). "Cold" starts from empty compile caches (inductor's with its
-precompiled headers, and the one mdd's CPU kernels are built into, as on a fresh machine); "warm"
-reuses the caches its own cold run left. Both commits read one dataset, generated before any timing.
-Each arm records the share of the machine's CPU time the hypervisor stole meanwhile (``steal``): on a
-shared cloud VM it moves a wall time by itself, so a round whose arms were stolen from unequally says so. With ``--quickstart``
-the README's main job also runs under each commit, cold. With ``--breakdown`` a probe measures,
-in one process per commit, what a trial pays beyond its steady work: the training graph's compilation (a first and
-a second trainer in the process), an evaluation's first decision (the 1st, 2nd and 9th
+(``--change-first`` starts with the change, to complete an earlier run's round in the other order).
+"Cold" starts from empty compile caches (inductor's with its precompiled headers, and the one mdd's
+CPU kernels are built into, as on a fresh machine); "warm" reuses the caches its own cold run left.
+Both commits read one dataset, generated before any timing. Each arm records the share of the
+machine's CPU time the hypervisor stole meanwhile (``steal``): on a shared cloud VM it moves a wall
+time by itself, so a round whose arms were stolen from unequally says so. With ``--quickstart`` the
+README's main job also runs under each commit, cold. With ``--breakdown`` a probe measures, in one
+process per commit, what a trial pays beyond its steady work: the training graph's compilation (a
+first and a second trainer in the process), an evaluation's first decision (the 1st, 2nd and 9th
 evaluation in the process: dynamo's recompile limit is 8) and the steady step and decision.
 
     python benchmarks/bench_sweep.py --baseline 12f9cde --change HEAD --json sweep.json
