@@ -8,10 +8,14 @@ study and the MLflow backend store, an ``mlflow server`` proxying artifacts, a R
 (``ray start --head``) and a worker node (``ray start --address``) as separate processes. The
 worker node runs in its own mount namespace with an empty tmpfs over the driver's directory
 (its working, data and output directories), so only ``--storage-path`` is common to both
-nodes, and a path that exists only on the driver fails loudly.
+nodes, and a path that exists only on the driver fails loudly. The cluster runs with Ray's token
+authentication on (``RAY_AUTH_MODE=token``): the drill makes one token, and every node and the
+driver get it through ``RAY_AUTH_TOKEN_PATH``; everything runs with HOME a fresh empty directory,
+so no token an earlier Ray left in ~/.ray can make it pass.
 
 The drill:
-1. a sweep on the two nodes with the default SQLite study is refused (exit 2, one line);
+1. drivers that cannot join (no token, a wrong token, an address nothing listens on) and a sweep
+   on the two nodes with the default SQLite study are refused (exit 2, one line each);
 2. a 4-trial smoke sweep (2 workers, longer training so there is a middle to kill it in)
    runs with trials on both nodes;
 3. once a trial on the worker node has written a checkpoint mid-training, every process of
@@ -20,9 +24,11 @@ The drill:
 4. pass: the sweep exits 0 with its table; every trial COMPLETE exactly once in Optuna; exactly
    one MLflow trial run per trial and one training run per trial, task and seed on the server;
    the killed trial's attempts.log shows a second attempt resuming from the checkpoint step it
-   was killed after; no training step up to there was logged twice. Exit 1 naming the first
-   check that fails.
+   was killed after; no training step up to there was logged twice; the token is in no file the
+   sweep wrote. Exit 1 naming the first check that fails.
 
+It stops only what it started (its own sessions, namespaces and PostgreSQL), never other Ray
+processes on the machine.
 Takes about 3-4 minutes on 2 cores. ``.ci/run`` runs it before the test suite.
 """
 
@@ -32,6 +38,7 @@ import argparse
 import glob
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -81,11 +88,22 @@ class Drill:
         self.shared = root / "shared"  # --storage-path: what every node mounts
         for d in (self.driver, self.shared):
             d.mkdir(parents=True)
-        self.procs: list[subprocess.Popen] = []
-        self.env = {**os.environ, "RAY_TMPDIR": str(root / "ray"), "PYTHONWARNINGS": "ignore",
+        self.procs: list[subprocess.Popen] = []  # each the leader of a session of its own
+        # A fresh empty HOME, so a token an earlier local Ray left in ~/.ray cannot make the drill
+        # pass; the cluster's token is made once and handed to every node and to the driver.
+        home, secrets_dir = root / "home", root / "secrets"
+        home.mkdir()
+        secrets_dir.mkdir(mode=0o700)
+        self.token = secrets.token_hex(32)
+        self.token_file = secrets_dir / "ray-token"
+        self.token_file.touch(mode=0o600)
+        self.token_file.write_text(self.token)
+        self.env = {**os.environ, "HOME": str(home), "RAY_TMPDIR": str(root / "ray"), "PYTHONWARNINGS": "ignore",
                     "RAY_USAGE_STATS_ENABLED": "0", "RAY_health_check_period_ms": "1000",
-                    "RAY_health_check_failure_threshold": "5"}
-        self.env.pop("RAY_ADDRESS", None)
+                    "RAY_health_check_failure_threshold": "5",
+                    "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(self.token_file)}
+        for key in ("RAY_ADDRESS", "RAY_AUTH_TOKEN"):
+            self.env.pop(key, None)
         (root / "ray").mkdir()
         self.workers: list[subprocess.Popen] = []
 
@@ -135,13 +153,23 @@ class Drill:
         return url
 
     def ray_head(self) -> str:
+        """The head node, blocking in a session of its own: teardown stops that session, no other Ray."""
         port = free_port()
-        subprocess.run([str(BIN / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
-                        "--num-cpus", "1", "--include-dashboard", "false", "--disable-usage-stats",
-                        *self._agent_ports()],
-                       env={**self.env, "MDD_DATA_DIR": str(self.driver / "data")}, check=True,
-                       stdout=self.log("ray-head"), stderr=subprocess.STDOUT)
-        return f"127.0.0.1:{port}"
+        proc = subprocess.Popen([str(BIN / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port",
+                                 str(port), "--num-cpus", "1", "--include-dashboard", "false", "--disable-usage-stats",
+                                 "--block", *self._agent_ports()],
+                                env={**self.env, "MDD_DATA_DIR": str(self.driver / "data")},
+                                stdout=self.log("ray-head"), stderr=subprocess.STDOUT, start_new_session=True)
+        self.procs.append(proc)
+        address = f"127.0.0.1:{port}"
+
+        def up():
+            if proc.poll() is not None:
+                raise DrillFailed(f"ray start --head exited {proc.returncode} ({self.root / 'ray-head.log'})")
+            return self.nodes_alive(address) >= 1
+
+        wait_for("the Ray head", up, 90, every=1)
+        return address
 
     @staticmethod
     def _agent_ports() -> list[str]:
@@ -188,8 +216,14 @@ class Drill:
                     pass
         return pids
 
-    def sweep(self, address: str, storage: str | None, tracking: str | None, out: str, extra=()) -> subprocess.Popen:
+    def sweep(self, address: str, storage: str | None, tracking: str | None, out: str, extra=(),
+              env_changes: dict | None = None) -> subprocess.Popen:
         env = {**self.env, "MDD_DATA_DIR": str(self.driver / "data")}
+        for key, value in (env_changes or {}).items():
+            if value is None:
+                env.pop(key, None)
+            else:
+                env[key] = value
         if tracking:
             env["MLFLOW_TRACKING_URI"] = tracking
         cmd = [str(BIN / "mdd-sweep"), *SWEEP, "--address", address, "--out", str(self.driver / out), *extra]
@@ -199,15 +233,59 @@ class Drill:
                                 text=True)
 
     def teardown(self) -> None:
-        subprocess.run([str(BIN / "ray"), "stop", "--force"], env=self.env, capture_output=True)
-        for proc in self.workers + self.procs:
-            for pid in self.namespace_pids(proc) if proc in self.workers else [proc.pid]:
-                try:
-                    os.killpg(pid, signal.SIGKILL) if proc in self.procs else os.kill(pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    pass
+        """Stop what the drill started and nothing else: its sessions (the head and every process
+        Ray started under it, the mlflow server), its worker nodes' namespaces, its PostgreSQL."""
+        for proc in self.workers:
+            for pid in self.namespace_pids(proc):
+                _kill(pid)
+        for proc in self.procs:
+            for pid in session_pids(proc.pid):
+                _kill(pid)
         if getattr(self, "pg_stop", None):
             subprocess.run(self.pg_stop, capture_output=True)
+
+
+def _kill(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def session_pids(sid: int) -> list[int]:
+    """Every process in session ``sid`` (field 6 of /proc/PID/stat)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[3]) == sid:
+                pids.append(int(entry))
+    return pids
+
+
+def refused_once(drill: Drill, label: str, proc: subprocess.Popen, words: str) -> None:
+    """A sweep refused before any trial: exit 2, one line that says ``words``, no traceback."""
+    out, _ = proc.communicate(timeout=180)
+    lines = [line for line in out.strip().splitlines() if line.strip()]
+    last = lines[-1] if lines else ""
+    check(proc.returncode == 2 and len(lines) == 1 and words in last and drill.token not in out,
+          f"a driver {label}: exit {proc.returncode}, {len(lines)} line(s): {last[:220]}")
+
+
+def holding(needle: str, roots: list[Path]) -> list[str]:
+    """The files under ``roots`` whose bytes contain ``needle``."""
+    found, raw = [], needle.encode()
+    for top in roots:
+        for path in (p for p in top.rglob("*") if p.is_file()) if top.exists() else []:
+            try:
+                if raw in path.read_bytes():
+                    found.append(str(path))
+            except OSError:
+                pass
+    return found
 
 
 def trial_dirs(shared: Path) -> list[Path]:
@@ -271,13 +349,18 @@ def run(args) -> dict:
         print(f"services up in {time.time() - t0:.0f} s: PostgreSQL, mlflow server {tracking}, Ray head {address}, "
               "worker node 1 (own mount namespace)", flush=True)
 
-        print("1. a two-node sweep on the default SQLite study", flush=True)
-        refused = drill.sweep(address, None, tracking, "refused", ["--trials", "1"])
-        out, _ = refused.communicate(timeout=120)
-        lines = [line for line in out.strip().splitlines() if line.strip()]
-        check(refused.returncode == 2 and len(lines) == 1 and "--storage" in lines[-1],
-              f"refused before any trial, exit {refused.returncode}: {lines[-1] if lines else ''}")
-        check(not (drill.driver / "refused" / "sweep.json").exists(), "nothing written for the refused sweep")
+        print("1. drivers that cannot join, and a two-node sweep on the default SQLite study", flush=True)
+        wrong = drill.root / "secrets" / "wrong-token"
+        wrong.write_text(secrets.token_hex(32))
+        for label, address_used, changes, words in (
+                ("without the token", address, {"RAY_AUTH_TOKEN_PATH": None}, "RAY_AUTH_TOKEN_PATH"),
+                ("with a wrong token", address, {"RAY_AUTH_TOKEN_PATH": str(wrong)}, "refused this driver's token"),
+                ("at an address nothing listens on", f"127.0.0.1:{free_port()}", {}, "no Ray cluster answers")):
+            refused_once(drill, label, drill.sweep(address_used, None, tracking, "refused", ["--trials", "1"],
+                                                   env_changes=changes), words)
+        refused_once(drill, "on the default SQLite study", drill.sweep(address, None, tracking, "refused",
+                                                                       ["--trials", "1"]), "--storage")
+        check(not (drill.driver / "refused" / "sweep.json").exists(), "nothing written for the refused sweeps")
 
         print(f"2. {TRIALS} trials, 2 workers, on both nodes", flush=True)
         proc = drill.sweep(address, f"{pg}/optuna", tracking, "sweep",
@@ -360,6 +443,9 @@ def run(args) -> dict:
         repeated = sorted({s for s in steps if s <= killed_at and steps.count(s) > 1})
         check(not repeated and max(steps) == STEPS, f"no step up to {killed_at} logged twice (repeated: {repeated}); "
               f"training reached step {max(steps)}")
+        leaks = holding(drill.token, [drill.driver, drill.shared, root / "mlartifacts", root / "home"]) + (
+            ["the sweep's output"] if drill.token in text else [])
+        check(not leaks, f"the Ray token is in no file the sweep wrote and not in its output: {leaks[:5]}")
         after = counts(f"{pg}/optuna", tracking)
         print(f"     after the sweep: {after}", flush=True)
         report.update(passed=True, after=after, trials=states, mlflow_trial_runs=per_trial, mlflow_training_runs=per_train,

@@ -63,3 +63,83 @@ def write_hdf5(path, obs_dim, act_dim, n=10):
                          terminals=np.zeros(n), timeouts=np.zeros(n)).items():
             f[k] = v
     return path
+
+
+class TokenCluster:
+    """A Ray head of known size started as users start one (``ray start --head``), in a session of
+    its own, with token authentication on and its token in a file; ``env`` is what a driver needs."""
+
+    def __init__(self, root, cpus=1, gpus=0):
+        import secrets
+        import socket
+        import subprocess
+        import sys
+        import time
+        from pathlib import Path
+
+        self.root = Path(root)
+        (self.root / "ray").mkdir(parents=True)
+        (self.root / "home").mkdir()
+        self.token_file = self.root / "ray-token"
+        self.token_file.write_text(secrets.token_hex(32))
+        self.token_file.chmod(0o600)
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.address = f"127.0.0.1:{port}"
+        self.env = {**os.environ, "HOME": str(self.root / "home"), "RAY_TMPDIR": str(self.root / "ray"),
+                    "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(self.token_file),
+                    "RAY_USAGE_STATS_ENABLED": "0", "PYTHONWARNINGS": "ignore"}
+        for key in ("RAY_ADDRESS", "RAY_AUTH_TOKEN"):
+            self.env.pop(key, None)
+        ray = Path(sys.executable).parent / "ray"
+        self.proc = subprocess.Popen([str(ray), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                                      "--num-cpus", str(cpus), "--num-gpus", str(gpus), "--include-dashboard", "false",
+                                      "--disable-usage-stats", "--block"],
+                                     env=self.env, stdout=open(self.root / "head.log", "wb"),
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+        end = time.time() + 90
+        while time.time() < end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"ray start --head exited: {(self.root / 'head.log').read_text()[-2000:]}")
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                return
+            except OSError:
+                time.sleep(0.5)
+        self.stop()
+        raise RuntimeError("the Ray head did not come up within 90 s")
+
+    def stop(self):
+        import signal
+
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    stat = open(f"/proc/{entry}/stat").read()
+                except OSError:
+                    continue
+                if int(stat.rsplit(")", 1)[1].split()[3]) == self.proc.pid:
+                    try:
+                        os.kill(int(entry), signal.SIGKILL)
+                    except OSError:
+                        pass
+
+
+@pytest.fixture
+def token_cluster(tmp_path_factory):
+    """Start Ray heads of a given size with token authentication (``token_cluster(cpus=2)``), all
+    stopped, and only they, at the end of the test."""
+    import tempfile
+    from pathlib import Path
+
+    started = []
+
+    def start(cpus=1, gpus=0):
+        root = Path(tempfile.mkdtemp(prefix="mtc", dir="/tmp"))  # short: Ray's socket paths live under it
+        started.append(TokenCluster(root, cpus, gpus))
+        return started[-1]
+
+    yield start
+    for cluster in started:
+        cluster.stop()

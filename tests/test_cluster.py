@@ -13,7 +13,7 @@ import pytest
 from mdd.cli import resolve_dataset, sweep_main
 from mdd.data import storage
 from mdd.data.defaults import DatasetRef
-from mdd.errors import ConfigError, DatasetError
+from mdd.errors import ConfigError, DatasetError, MddError
 from mdd.sweep import results, runner, workers
 from mdd.sweep.runner import SweepOptions, check_cluster, run_sweep
 from mdd.sweep.space import space_for
@@ -287,3 +287,57 @@ def test_a_trial_whose_worker_is_lost_runs_again_on_it_after_a_pause(monkeypatch
     assert len(ex.ray.calls) == 4 and len(ex.idle) == 1  # the worker serves the re-enqueued trial
     ex.shutdown()
     assert ex.ray.killed[-1] == "reporter" and len(ex.ray.killed) == 2
+
+
+def test_a_refused_connection_is_one_line_naming_the_fix():
+    from ray.exceptions import AuthenticationError
+
+    no_token = AuthenticationError("Token authentication is enabled on this client, but it has no token or the "
+                                   "cluster has token authentication disabled. To connect ...")
+    wrong = AuthenticationError("RPC error: InvalidAuthToken: Authentication token is missing or incorrect. To ...")
+    for exc, why in ((no_token, "this driver has no token"), (wrong, "refused this driver's token")):
+        line = workers.connect_error("10.0.0.1:6379", exc)
+        assert why in line and "RAY_AUTH_TOKEN_PATH" in line and "ray get-auth-token" in line and "\n" not in line
+        assert "disabled" not in line  # never the advice to switch authentication off
+    line = workers.connect_error("10.0.0.1:6379", ConnectionError("Could not find any running Ray instance.\nmore"))
+    assert line == ("cannot connect to the Ray cluster at 10.0.0.1:6379 "
+                    "(ConnectionError: Could not find any running Ray instance.)")
+
+
+def test_an_address_nothing_listens_on_is_refused_in_seconds():
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = time.perf_counter()
+    with pytest.raises(MddError, match=f"no Ray cluster answers at 127.0.0.1:{port}"):
+        workers.RayCluster(f"127.0.0.1:{port}", 1, 1)
+    assert time.perf_counter() - start < 10
+    with pytest.raises(MddError, match="is not HOST:PORT"):
+        workers.RayCluster("127.0.0.1:http", 1, 1)
+
+
+@pytest.mark.slow
+def test_a_driver_without_the_clusters_token_is_refused_in_one_line(tmp_path, token_cluster):
+    """A cluster with token authentication, started as the README says: the sweep's driver without
+    its token, or with a wrong one, prints one line naming the fix and exits 2, before any trial."""
+    import subprocess
+    import sys
+
+    cluster = token_cluster(cpus=1)
+    wrong = tmp_path / "wrong-token"
+    wrong.write_text("0" * 64)
+    script = str(Path(sys.executable).parent / "mdd-sweep")
+    for token, words in ((None, "this driver has no token"), (str(wrong), "refused this driver's token")):
+        env = {k: v for k, v in cluster.env.items() if k != "RAY_AUTH_TOKEN_PATH"}
+        if token:
+            env["RAY_AUTH_TOKEN_PATH"] = token
+        out = subprocess.run([script, "maze2d", "--profile", "smoke", "--trials", "1", "--address", cluster.address,
+                              "--out", str(tmp_path / "s")], env=env, capture_output=True, text=True, timeout=120)
+        lines = (out.stdout + out.stderr).strip().splitlines()
+        assert out.returncode == 2 and len(lines) == 1, out.stdout + out.stderr
+        assert words in lines[0] and "RAY_AUTH_TOKEN_PATH" in lines[0]
+        assert cluster.token_file.read_text() not in out.stdout + out.stderr
+    assert not (tmp_path / "s" / "sweep.json").exists()

@@ -7,7 +7,10 @@ runs a trial again when its worker or node is lost. ``mdd.sweep.runner`` drives 
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -50,10 +53,13 @@ class RayCluster:
             kwargs.update(address="local", num_cpus=num_cpus,
                           _system_config={"prestart_worker_first_driver": False, "enable_worker_prestart": False})
         self.started_here = not ray.is_initialized()
+        if self.address:
+            _check_reachable(self.address)
         try:
-            ray.init(**kwargs)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise MddError(f"cannot connect to the Ray cluster at {self.address} ({str(exc).splitlines()[0][:160]})") from None
+            with _stderr_kept_on_success():
+                ray.init(**kwargs)
+        except Exception as exc:  # noqa: BLE001 (every way of not joining is the user's to fix)
+            raise MddError(connect_error(self.address, exc)) from None
 
     def nodes(self) -> list[dict]:
         return [n for n in self.ray.nodes() if n.get("Alive")]
@@ -75,6 +81,56 @@ class RayCluster:
     def shutdown(self) -> None:
         if self.started_here:
             self.ray.shutdown()
+
+
+AUTH_FIX = ("give this driver the cluster's token: RAY_AUTH_TOKEN_PATH=FILE (the file every node was started "
+            "with) or RAY_AUTH_TOKEN; `ray get-auth-token` on the head node prints it")
+
+
+def connect_error(address: str | None, exc: BaseException) -> str:
+    """One line for a failed ``ray.init``: what went wrong and what fixes it (never the token itself)."""
+    first = (str(exc).strip().splitlines() or [exc.__class__.__name__])[0]
+    where = f"the Ray cluster at {address}" if address else "a local Ray instance"
+    if exc.__class__.__name__ == "AuthenticationError" or "InvalidAuthToken" in first:
+        why = "the cluster refused this driver's token" if "InvalidAuthToken" in first else "this driver has no token"
+        return f"cannot authenticate to {where} ({why}): {AUTH_FIX}"
+    return f"cannot connect to {where} ({exc.__class__.__name__}: {first[:160]})"
+
+
+@contextlib.contextmanager
+def _stderr_kept_on_success():
+    """Hold back what Ray's C++ core writes to stderr while it connects (a warning per refused
+    handshake): replayed if the connection succeeds, dropped when it fails, where the sweep's one
+    line says what to fix."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        held.seek(0)  # reached only when the connection succeeded
+        text = held.read()
+    if text:
+        sys.stderr.write(text.decode(errors="replace"))
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail in seconds, not after Ray's minute of retries, when nothing listens at ``HOST:PORT``."""
+    import socket
+
+    if address == "auto" or "://" in address or ":" not in address:
+        return  # Ray resolves these itself (the local cluster's file, Ray Client)
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except ValueError:
+        raise MddError(f"--address {address!r} is not HOST:PORT") from None
+    except OSError as exc:
+        raise MddError(f"no Ray cluster answers at {address} ({exc.__class__.__name__}): start its head with "
+                       "`ray start --head --port PORT` or fix --address / RAY_ADDRESS") from None
 
 
 def trial_device(cfg, cluster: RayCluster | None) -> tuple[str, float]:
