@@ -272,7 +272,8 @@ def refused_once(drill: Drill, label: str, proc: subprocess.Popen, words: str) -
     lines = [line for line in out.strip().splitlines() if line.strip()]
     last = lines[-1] if lines else ""
     check(proc.returncode == 2 and len(lines) == 1 and words in last and drill.token not in out,
-          f"a driver {label}: exit {proc.returncode}, {len(lines)} line(s): {last[:220]}")
+          f"a driver {label}: exit {proc.returncode}, {len(lines)} line(s): "
+          + (last[:220] if len(lines) == 1 else " | ".join(lines)[-1500:]))
 
 
 def holding(needle: str, roots: list[Path]) -> list[str]:

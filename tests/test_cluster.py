@@ -341,3 +341,20 @@ def test_a_driver_without_the_clusters_token_is_refused_in_one_line(tmp_path, to
         assert words in lines[0] and "RAY_AUTH_TOKEN_PATH" in lines[0]
         assert cluster.token_file.read_text() not in out.stdout + out.stderr
     assert not (tmp_path / "s" / "sweep.json").exists()
+
+
+def test_an_authentication_error_behind_a_bare_connection_error_is_named():
+    """Ray 2.52 raises a bare ConnectionError from the RuntimeError that holds the refusal."""
+    from ray.exceptions import AuthenticationError
+
+    try:
+        try:
+            try:
+                raise AuthenticationError("RPC error: InvalidAuthToken: Authentication token is missing or incorrect.")
+            except AuthenticationError as inner:
+                raise RuntimeError(f"Failed to connect to GCS. Last connection error: {inner}")
+        except RuntimeError:
+            raise ConnectionError
+    except ConnectionError as exc:
+        line = workers.connect_error("10.0.0.1:6379", exc)
+    assert "refused this driver's token" in line and "RAY_AUTH_TOKEN_PATH" in line

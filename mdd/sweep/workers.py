@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import sys
 import tempfile
 import time
@@ -91,8 +92,13 @@ def connect_error(address: str | None, exc: BaseException) -> str:
     """One line for a failed ``ray.init``: what went wrong and what fixes it (never the token itself)."""
     first = (str(exc).strip().splitlines() or [exc.__class__.__name__])[0]
     where = f"the Ray cluster at {address}" if address else "a local Ray instance"
-    if exc.__class__.__name__ == "AuthenticationError" or "InvalidAuthToken" in first:
-        why = "the cluster refused this driver's token" if "InvalidAuthToken" in first else "this driver has no token"
+    chain, seen = [], exc  # older Rays raise a bare ConnectionError from the AuthenticationError
+    while seen is not None and len(chain) < 8:
+        chain.append(seen)
+        seen = seen.__cause__ or seen.__context__
+    text = " ".join(str(e) for e in chain)
+    if any(e.__class__.__name__ == "AuthenticationError" for e in chain) or "InvalidAuthToken" in text:
+        why = "the cluster refused this driver's token" if "InvalidAuthToken" in text else "this driver has no token"
         return f"cannot authenticate to {where} ({why}): {AUTH_FIX}"
     return f"cannot connect to {where} ({exc.__class__.__name__}: {first[:160]})"
 
@@ -100,8 +106,9 @@ def connect_error(address: str | None, exc: BaseException) -> str:
 @contextlib.contextmanager
 def _stderr_kept_on_success():
     """Hold back what Ray's C++ core writes to stderr while it connects (a warning per refused
-    handshake): replayed if the connection succeeds, dropped when it fails, where the sweep's one
-    line says what to fix."""
+    handshake): its warnings and errors replayed if the connection succeeds (its info lines, such as
+    Ray 2.52's "Loaded authentication token from file", dropped), all of it dropped when it fails,
+    where the sweep's one line says what to fix."""
     sys.stderr.flush()
     saved = os.dup(2)
     with tempfile.TemporaryFile() as held:
@@ -113,8 +120,12 @@ def _stderr_kept_on_success():
             os.close(saved)
         held.seek(0)  # reached only when the connection succeeded
         text = held.read()
-    if text:
-        sys.stderr.write(text.decode(errors="replace"))
+    kept = [line for line in text.decode(errors="replace").splitlines(keepends=True) if not _RAY_INFO.match(line)]
+    if kept:
+        sys.stderr.write("".join(kept))
+
+
+_RAY_INFO = re.compile(r"^\[[0-9-]+ [0-9:,]+ I \d+ \d+\] ")  # a Ray C++ log line at level INFO
 
 
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
