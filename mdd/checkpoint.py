@@ -8,6 +8,7 @@ from typing import Any
 
 import torch
 
+from mdd import atomic
 from mdd.errors import CheckpointError
 
 FORMAT = "mdd-checkpoint"
@@ -16,19 +17,10 @@ NAME = "checkpoint.pt"
 
 
 def save(state: dict[str, Any], path: str | os.PathLike) -> Path:
-    """Write to a temporary file beside ``path``, fsync, then rename over it."""
+    """Write through a temporary file of this writer's own beside ``path`` (mdd.atomic)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save({"format": FORMAT, "version": VERSION, **state}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic.replacing(path) as tmp:
+        torch.save({"format": FORMAT, "version": VERSION, **state}, tmp)
     return path
 
 

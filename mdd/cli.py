@@ -71,7 +71,9 @@ def _run(prog: str, body: Callable[[argparse.Namespace], int], parser: argparse.
     try:
         return body(args)
     except MddError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
+        from mdd.redact import redact
+
+        print(f"{prog}: error: {redact(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

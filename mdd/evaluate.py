@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mdd import accel, checkpoint, device as devices, provenance, tracking
+from mdd import accel, atomic, checkpoint, device as devices, provenance, tracking
 from mdd.agent import Agent
 from mdd.data.windows import Normalizer
 from mdd.config import Config
@@ -121,10 +121,7 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
         method=state.get("method", "mdd"), recipe=provenance.RECIPE,
         precision=accel.precision_name(getattr(planner, "dtype", None)),
     )
-    path = Path(run_dir) / EVAL_FILE
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(asdict(result), indent=2))
-    os.replace(tmp, path)
+    path = atomic.write_json(Path(run_dir) / EVAL_FILE, asdict(result), indent=2)
     # one copy per evaluated step too: a learning curve's earlier points keep their episodes
     step_path = path.with_name(f"eval-step{result.step}.json")
     shutil.copyfile(path, step_path)

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch.optim.lr_scheduler import CosineAnnealingLR, LambdaLR
 from tqdm.auto import tqdm
 
-from mdd import accel, checkpoint, provenance, tracking
+from mdd import accel, atomic, checkpoint, provenance, tracking
 from mdd.agent import Agent
 from mdd.config import Config
 from mdd.data.storage import Dataset
@@ -218,9 +218,7 @@ def check_compatible(state: dict, task: Task, schedule: Schedule | None, where: 
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    atomic.write_json(path, data, indent=2, sort_keys=True)
 
 
 def _run_info(run_dir: Path) -> dict:

@@ -257,6 +257,7 @@ def _executor(lose: int, lines: list):
     ex.ray, ex.echo, ex.reporter = _FakeRay(lose), lines.append, "reporter"
     ex.idle, ex.refs, ex.waiting = [_FakeWorker(ex.ray, "worker-a")], {}, []
     ex.prewarms, ex.barrier, ex.started = [], [], set()
+    ex.mail = _Ref(None)  # the report mailbox: nothing to collect
     return ex
 
 

@@ -149,3 +149,37 @@ def test_the_planner_sees_dvs_positions_by_default_and_the_full_59_as_an_option(
         assert seen == [(3, dim)]
     with pytest.raises(MddError, match="no state view 'velocities'"):
         task.state_dims("velocities")
+
+
+def test_looking_ahead_leaves_the_episode_untouched_and_sees_where_the_demonstrator_goes():
+    """Oracle plans (mdd/tasks/kitchen/oracle.py): peeking k steps ahead restores everything (physics,
+    derived quantities, the servo's last observation, the noise generator, the script), so an episode
+    that peeks every step is the one that never peeks; and the peeked state is the one reached."""
+    from mdd.tasks.base import episode_seed
+    from mdd.tasks.kitchen.oracle import Lookahead
+
+    def episode(peek: bool):
+        env = make_env()
+        obs = env.reset(seed=episode_seed(0, 3))[0]["observation"]
+        look = Lookahead(env, TARGETS)
+        states, ahead = [obs.copy()], []
+        for _ in range(60):
+            if peek:
+                ahead.append(look.ahead(4))
+            states.append(env.step(look.action())[0]["observation"].copy())
+        env.close()
+        return np.array(states), ahead
+
+    plain, _ = episode(False)
+    peeked, ahead = episode(True)
+    assert np.array_equal(plain, peeked)
+    assert all(np.array_equal(ahead[t], peeked[t + 4]) for t in range(50))
+    assert np.abs(peeked[-1] - peeked[0]).max() > 0.1  # the arm moved: the check is not of a frozen scene
+
+
+def test_the_demonstrator_in_the_evaluation_loop_completes_the_targets():
+    from mdd.tasks.kitchen.oracle import DemonstratorPolicy
+
+    scores = get_task("kitchen-partial").run_episodes(DemonstratorPolicy(TARGETS), 2, seed=0, num_envs=2,
+                                                      progress=False)
+    assert list(scores) == [4.0, 4.0]

@@ -294,22 +294,26 @@ def test_the_expected_remaining_time_comes_from_the_measured_trials():
     assert "about 70 s left" in expected_remaining(optuna_study_of([70.0]), 3, 2, running=[65.0])
 
 
-@pytest.mark.parametrize("pruner,pruned", [(optuna.pruners.NopPruner(), False),
-                                            (optuna.pruners.MedianPruner(n_startup_trials=2), True)])
-def test_the_ray_reporter_prunes_by_the_spaces_pruner(tmp_path, pruner, pruned):
-    """The reporter actor loads the study from its storage, and optuna gives a loaded study the
-    median pruner unless told otherwise: a space with `pruner: none` must never be pruned."""
-    from mdd.sweep.workers import _StorageReporter
+def test_a_trials_report_waits_in_the_mailbox_until_the_driver_answers():
+    """Trials report through an actor that only holds their reports: the driver, which alone holds the
+    study (and its storage's password), records them and answers each whether to stop."""
+    import asyncio
 
-    storage = f"sqlite:///{tmp_path / 'study.db'}"
-    study = optuna.create_study(study_name="s", storage=storage, direction="maximize", pruner=pruner)
-    for good in (50.0, 60.0, 70.0):
-        trial = study.ask()
-        trial.report(good, 0)
-        study.tell(trial, good)
-    bad = study.ask()
-    reporter = _StorageReporter(storage, "s", pruner)
-    assert reporter.report(bad.number, -10.0, 0) is pruned
+    from mdd.sweep.workers import ReportMailbox
+
+    async def scenario():
+        box = ReportMailbox()
+        first = asyncio.ensure_future(box.report_values(3, {0: 1.5}))
+        second = asyncio.ensure_future(box.report_values(4, {0: -2.0}))
+        taken = await box.take(timeout=5)
+        assert [(n, v) for _, n, v in taken] == [(3, {0: 1.5}), (4, {0: -2.0})]
+        assert not first.done() and not second.done()  # nothing answered yet: the trials wait
+        box.decide(taken[1][0], True)
+        box.decide(taken[0][0], False)
+        assert await first is False and await second is True
+        assert await box.take(timeout=0.05) == [] and box.answers == {}
+
+    asyncio.run(scenario())
 
 
 def test_the_paired_pruner_stops_a_trial_worse_episode_by_episode_not_one_within_noise(tmp_path):
@@ -317,7 +321,7 @@ def test_the_paired_pruner_stops_a_trial_worse_episode_by_episode_not_one_within
     (the same episode seeds): consistently worse stops; the same up to noise goes on, though a
     rung's mean could fall either side of a median."""
     from mdd.sweep.runner import LocalReporter, _pruner
-    from mdd.sweep.workers import _StorageReporter
+    from mdd.sweep.workers import RayExecutor
     from mdd.sweep.space import SearchSpace
     from mdd.sweep.trial import episode_steps
 
@@ -336,8 +340,19 @@ def test_the_paired_pruner_stops_a_trial_worse_episode_by_episode_not_one_within
     assert local.report_values(worse.number, episode_steps(0, {k: [v - 15.0 for v in vs] for k, vs in best_scores.items()}))
     jitter = {k: [v + (0.4 if i % 2 else -0.4) for i, v in enumerate(vs)] for k, vs in best_scores.items()}
     assert not local.report_values(level.number, episode_steps(0, jitter))
-    # the same through the Ray reporter's storage path
+    # the same answered by the driver to a report that reached it through Ray's mailbox
     other = study.ask()
-    remote = _StorageReporter(storage, "s", pruner)
-    assert remote.report_values(other.number, episode_steps(0, {k: [v - 15.0 for v in vs] for k, vs in best_scores.items()}))
+    local.trials[other.number] = other
+    answered = []
+
+    class Mailbox:
+        class decide:
+            @staticmethod
+            def remote(key, prune):
+                answered.append((key, prune))
+
+    ex = object.__new__(RayExecutor)
+    ex.local_reporter, ex.reporter, ex.echo = local, Mailbox, print
+    ex._answer([(7, other.number, episode_steps(0, {k: [v - 15.0 for v in vs] for k, vs in best_scores.items()}))])
+    assert answered == [(7, True)]
     assert set(episode_steps(1, best_scores)) == {100_000 + i * 10_000 + k for i in (0, 1) for k in range(5)}

@@ -24,6 +24,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from mdd import atomic
 from mdd.errors import DatasetError
 
 FORMAT = "mdd-dataset"
@@ -105,26 +106,19 @@ def _encode_attr(value: Any) -> Any:
 def save(dataset: Dataset, path: str | os.PathLike) -> Path:
     """Write atomically: a crash leaves either the old file or none, never half a file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.create_dataset("observations", data=dataset.observations.astype(np.float32), compression="gzip", compression_opts=1)
-            f.create_dataset("actions", data=dataset.actions.astype(np.float32), compression="gzip", compression_opts=1)
-            f.create_dataset("rewards", data=dataset.rewards.astype(np.float32))
-            f.create_dataset("terminals", data=dataset.terminals.astype(bool))
-            f.create_dataset("timeouts", data=dataset.timeouts.astype(bool))
-            for name, arr in dataset.infos.items():
-                f.create_dataset(f"infos/{name}", data=arr)
-            meta = {"format": FORMAT, "format_version": FORMAT_VERSION,
-                    "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
-            meta.update(dataset.meta)
-            for key, value in meta.items():
-                f.attrs[key] = _encode_attr(value)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic.replacing(path) as tmp, h5py.File(tmp, "w") as f:
+        f.create_dataset("observations", data=dataset.observations.astype(np.float32), compression="gzip", compression_opts=1)
+        f.create_dataset("actions", data=dataset.actions.astype(np.float32), compression="gzip", compression_opts=1)
+        f.create_dataset("rewards", data=dataset.rewards.astype(np.float32))
+        f.create_dataset("terminals", data=dataset.terminals.astype(bool))
+        f.create_dataset("timeouts", data=dataset.timeouts.astype(bool))
+        for name, arr in dataset.infos.items():
+            f.create_dataset(f"infos/{name}", data=arr)
+        meta = {"format": FORMAT, "format_version": FORMAT_VERSION,
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+        meta.update(dataset.meta)
+        for key, value in meta.items():
+            f.attrs[key] = _encode_attr(value)
     return path
 
 

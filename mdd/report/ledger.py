@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterable
 
-from mdd import checkpoint, provenance
+from mdd import atomic, checkpoint, provenance
 from mdd.config import Config, apply_overrides
 from mdd.errors import MddError
 
@@ -147,10 +147,7 @@ def append(path: str | os.PathLike, records: Iterable[dict[str, Any]]) -> int:
 
 def _replace(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename (callers hold the lock)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    atomic.write_text(path, text)
 
 
 def retire(path: str | os.PathLike, ids: Iterable[str], why: str) -> int:

@@ -27,10 +27,11 @@ from typing import Any, Callable, Protocol
 
 import optuna
 
-from mdd import device as devices, tracking
+from mdd import atomic, device as devices, tracking
 from mdd.config import resolve
 from mdd.errors import ConfigError, MddError
 from mdd.paths import default_tracking_uri
+from mdd.redact import PASSWORD_ENV, redact, with_password, without_password
 from mdd.schedule import Schedule
 from mdd.sweep import prewarm
 from mdd.sweep.space import ConstraintViolation, SearchSpace
@@ -163,7 +164,7 @@ def check_cluster(opts: SweepOptions, cluster: RayCluster) -> None:
         storage = meta["storage"]
         storage_path = Path(meta["storage_path"]) if meta.get("storage_path") else None
     if storage is None or _local_url(storage):
-        what = "the default SQLite file in --out" if storage is None else storage
+        what = "the default SQLite file in --out" if storage is None else redact(storage)
         raise ConfigError(f"a sweep on {n} nodes needs an Optuna storage every node reaches, not {what}: "
                           "pass --storage postgresql://USER@HOST/DB")
     uri = default_tracking_uri()
@@ -216,7 +217,10 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
         if changed:
             raise MddError(f"--resume continues {out}'s sweep as it was started; these differ: {'; '.join(changed)}")
         meta.setdefault("work_root", str((out / "trials").resolve()))
-        return meta, meta["storage"]
+        # sweep.json holds the URL without its password: given again with --storage, or found where
+        # the store's driver looks (PGPASSWORD, ~/.pgpass) or in MDD_STORAGE_PASSWORD
+        given = opts.storage if opts.storage and without_password(opts.storage) == meta["storage"] else None
+        return meta, given or with_password(meta["storage"])
     if meta_path.exists():
         raise MddError(f"{out} already holds a sweep: pass --resume to continue it, or another --out")
     out.mkdir(parents=True, exist_ok=True)
@@ -225,7 +229,7 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
     # On shared storage each sweep gets its own folder, so two sweeps with one --storage-path never mix.
     work_root = (opts.storage_path / "trials" / f"{opts.domain}-{created.replace(':', '')}-{secrets.token_hex(3)}"
                  if opts.storage_path else out / "trials")
-    meta = {"domain": opts.domain, "study_name": f"mdd-{opts.domain}", "storage": storage,
+    meta = {"domain": opts.domain, "study_name": f"mdd-{opts.domain}", "storage": without_password(storage),
             "space": opts.space.source, "profile": opts.space.profile, "seeds": opts.seeds, "settings": _settings(opts),
             "created": created, "mlflow_run_id": None, "work_root": str(work_root.resolve()),
             "storage_path": str(opts.storage_path.resolve()) if opts.storage_path else None}
@@ -233,9 +237,7 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
 
 
 def _write_meta(out: Path, meta: dict) -> None:
-    tmp = out / (SWEEP_FILE + ".partial")
-    tmp.write_text(json.dumps(meta, indent=2))
-    os.replace(tmp, out / SWEEP_FILE)
+    atomic.write_json(out / SWEEP_FILE, meta, indent=2)
 
 
 def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str], None] = print) -> optuna.Study:
@@ -292,9 +294,11 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
                                     sampler=_sampler(space, opts.seed), pruner=_pruner(space),
                                     load_if_exists=opts.resume)
     except optuna.exceptions.DuplicatedStudyError:
-        raise MddError(f"storage {storage} already has a study {meta['study_name']}: pass --resume") from None
+        raise MddError(f"storage {redact(storage)} already has a study {meta['study_name']}: pass --resume") from None
     except Exception as exc:
-        raise MddError(f"cannot open Optuna storage {storage} ({exc.__class__.__name__})") from None
+        hint = (f": its password goes in PGPASSWORD, ~/.pgpass or {PASSWORD_ENV}"
+                if "password" in str(exc).lower() else "")
+        raise MddError(f"cannot open Optuna storage {redact(storage)} ({exc.__class__.__name__}){hint}") from None
 
     refs = references(tasks)
     if opts.resume:  # a restarted seeded sampler would replay the proposals it made before the kill
@@ -325,7 +329,7 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         meta["mlflow_run_id"] = parent.run_id
         _write_meta(opts.out, meta)
         reporter = LocalReporter(study)
-        executor: Executor = (RayExecutor(cluster, storage, meta["study_name"], workers, study.pruner, echo)
+        executor: Executor = (RayExecutor(cluster, reporter, workers, echo)
                               if cluster is not None
                               else InProcessExecutor(reporter))
         if cluster is not None:

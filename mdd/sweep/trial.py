@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from mdd import checkpoint, tracking
+from mdd import atomic, checkpoint, tracking
 from mdd.config import resolve
 from mdd.data.defaults import DatasetRef
 from mdd.evaluate import evaluate
@@ -73,9 +73,7 @@ class TrialSpec:
     track: bool = True
 
     def save(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".partial")
-        tmp.write_text(json.dumps(asdict(self), indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        atomic.write_json(path, asdict(self), indent=1, sort_keys=True)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TrialSpec":
@@ -158,9 +156,7 @@ def _trial_run_id(work: Path) -> str | None:
 
 def _save_trial_run_id(work: Path, run_id: str | None) -> None:
     if run_id:
-        tmp = work / (TRIAL_FILE + ".partial")
-        tmp.write_text(json.dumps({"mlflow_run_id": run_id}))
-        os.replace(tmp, work / TRIAL_FILE)
+        atomic.write_json(work / TRIAL_FILE, {"mlflow_run_id": run_id})
 
 
 def _checkpoint_step(run_dir: Path) -> int | None:

@@ -176,16 +176,16 @@ class RayExecutor:
     checkpoints; a trial whose retries are spent comes back as WorkerLost for the driver to re-enqueue.
     """
 
-    def __init__(self, cluster: RayCluster, storage_url: str, study_name: str, workers: list,
-                 pruner: optuna.pruners.BasePruner, echo: Callable[[str], None] = print):
+    def __init__(self, cluster: RayCluster, reporter, workers: list, echo: Callable[[str], None] = print):
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         ray = self.ray = cluster.ray
         self.echo = echo
+        self.local_reporter = reporter  # the driver's: it alone talks to the study's storage
         node = ray.get_runtime_context().get_node_id()
-        # The reporter talks to the study's storage, which lives beside the driver.
-        self.reporter = ray.remote(num_cpus=0)(_StorageReporter).options(
-            scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote(storage_url, study_name, pruner)
+        self.reporter = ray.remote(num_cpus=0, max_concurrency=1000)(ReportMailbox).options(
+            scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote()
+        self.mail = self.reporter.take.remote()
         self.idle = list(workers)  # start_workers' actors
         self.prewarms: list = []  # mdd.sweep.prewarm's results, told once all are in
         self.barrier: list = []  # those that every worker's first trial waits for
@@ -229,9 +229,12 @@ class RayExecutor:
                     told = f"prewarm lost its worker ({exc.__class__.__name__})"
                 self.echo(f"    {told}")
                 self.prewarms = []
-        done, _ = self.ray.wait(list(self.refs), num_returns=1, timeout=5.0)
+        done, _ = self.ray.wait([*self.refs, self.mail], num_returns=1, timeout=5.0)
+        if self.mail in done:
+            self._answer(self.ray.get(self.mail))
+            self.mail = self.reporter.take.remote()
         out = []
-        for ref in done:
+        for ref in (r for r in done if r in self.refs):
             spec, handle, losses = self.refs.pop(ref)
             try:
                 out.append((spec.number, self.ray.get(ref)))
@@ -248,6 +251,16 @@ class RayExecutor:
                 out.append((spec.number, WorkerLost(f"{why} (lost {losses + 1} times)")))
             self.idle.append(handle)  # a restarted actor serves the next trial as well
         return out
+
+    def _answer(self, requests: list) -> None:
+        """The trials' intermediate reports, told to the study here; each trial hears whether to stop."""
+        for key, number, values in requests:
+            try:
+                prune = bool(self.local_reporter.report_values(number, values))
+            except Exception as exc:  # noqa: BLE001 (a report the study refuses stops nothing)
+                self.echo(f"trial {number:>3}: its report could not be recorded ({exc.__class__.__name__}: {exc})")
+                prune = False
+            self.reporter.decide.remote(key, prune)
 
     def shutdown(self) -> None:
         lost = [h for _, _, h, _ in self.waiting]
@@ -295,25 +308,43 @@ class TrialWorker:
         return run_trial(spec, _ActorReporter(reporter_handle))
 
 
-class _StorageReporter:
-    """Ray actor: reports intermediate values to the study and answers should_prune."""
+class ReportMailbox:
+    """Ray actor (async) between the trials and the driver: a trial's ``report_values`` waits here
+    until the driver, which alone holds the study (and its storage's credentials), has told the
+    study and answered whether to prune. The driver collects the waiting reports with ``take``."""
 
-    def __init__(self, storage_url: str, study_name: str, pruner: optuna.pruners.BasePruner):
-        optuna.logging.set_verbosity(optuna.logging.WARNING)
-        # A loaded study does not keep its pruner (optuna would give it the median pruner).
-        self.study = optuna.load_study(study_name=study_name, storage=storage_url, pruner=pruner)
-        self.ids: dict[int, int] = {}
+    def __init__(self):
+        import asyncio
 
-    def report(self, number: int, value: float, step: int) -> bool:
-        return self.report_values(number, {step: value})
+        self.asyncio = asyncio
+        self.pending: list[tuple[int, int, dict[int, float]]] = []
+        self.answers: dict[int, Any] = {}
+        self.arrived = asyncio.Event()
+        self.next_key = 0
 
-    def report_values(self, number: int, values: dict[int, float]) -> bool:
-        if number not in self.ids:
-            self.ids[number] = next(t._trial_id for t in self.study.get_trials(deepcopy=False) if t.number == number)
-        trial = optuna.trial.Trial(self.study, self.ids[number])
-        for step, value in values.items():
-            trial.report(value, step)
-        return bool(trial.should_prune())
+    async def report_values(self, number: int, values: dict[int, float]) -> bool:
+        key, self.next_key = self.next_key, self.next_key + 1
+        answer = self.answers[key] = self.asyncio.get_running_loop().create_future()
+        self.pending.append((key, number, values))
+        self.arrived.set()
+        try:
+            return await answer
+        finally:
+            self.answers.pop(key, None)
+
+    async def take(self, timeout: float = 30.0) -> list:
+        """The reports waiting for an answer (after at most ``timeout`` s, possibly none)."""
+        try:
+            await self.asyncio.wait_for(self.arrived.wait(), timeout)
+        except self.asyncio.TimeoutError:
+            pass
+        self.arrived.clear()
+        out, self.pending = self.pending, []
+        return out
+
+    def decide(self, key: int, prune: bool) -> None:
+        if key in self.answers and not self.answers[key].done():
+            self.answers[key].set_result(prune)
 
 
 class _ActorReporter:

@@ -11,6 +11,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from tqdm.auto import tqdm
 
+from mdd import atomic
 from mdd.data.storage import Dataset
 from mdd.data.windows import ValueSpec
 from mdd.errors import ConfigError, DatasetError
@@ -201,8 +202,5 @@ class Task(ABC):
         if key not in cache:
             ref = self.compute_reference_scores(episodes)
             cache[key] = {"random": ref.random, "expert": ref.expert, "episodes": ref.episodes}
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")  # workers may race here
-            tmp.write_text(json.dumps(cache, indent=1, sort_keys=True))
-            tmp.replace(path)
+            atomic.write_json(path, cache, indent=1, sort_keys=True)  # workers may race here
         return ReferenceScores(**cache[key])

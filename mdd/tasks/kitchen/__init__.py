@@ -137,6 +137,8 @@ class KitchenTask(Task):
         scores = np.zeros(episodes)
         for ids, envs, bar in self.episode_batches(episodes, num_envs, make_env, progress):
             obs = np.stack([env.reset(seed=episode_seed(seed, i))[0]["observation"] for env, i in zip(envs, ids)])
+            if hasattr(policy, "start"):  # an oracle (oracle.py) that looks into the environments
+                policy.start(envs)
             active = np.ones(len(ids), bool)
             done: list[set[str]] = [set() for _ in ids]
             for _ in range(self.episode_steps):

@@ -296,20 +296,21 @@ def _transit(first: Phase) -> list[Phase]:
         p = first.target(s)
         return np.array([p[0], min(p[1], s.ee_pos()[1], 0.3), max(p[2], CLEAR_HEIGHT)])
 
-    rise = Phase(lambda s: np.array([*s.ee_pos()[:2], CLEAR_HEIGHT + 0.05]), _latched_orientation(), first.grip,
+    rise = Phase(lambda s: np.array([*s.ee_pos()[:2], CLEAR_HEIGHT + 0.05]), _LatchedOrientation(), first.grip,
                  until=lambda s: s.ee_pos()[2] > CLEAR_HEIGHT, timeout=10, latch=True)
     return [rise, Phase(via, first.orient, first.grip, tol=0.1, timeout=10)]
 
 
-def _latched_orientation() -> Callable[[Scene], Vec]:
+class _LatchedOrientation:
     """The hand's orientation at the first call, held from then on."""
-    held: list[Vec] = []
 
-    def orient(s: Scene) -> Vec:
-        if not held:
-            held.append(s.ee_quat())
-        return held[0]
-    return orient
+    def __init__(self):
+        self.held: Vec | None = None
+
+    def __call__(self, s: Scene) -> Vec:
+        if self.held is None:
+            self.held = s.ee_quat()
+        return self.held
 
 
 SCRIPTS: dict[str, Callable[[Scene, Callable], list[Phase]]] = {
@@ -347,6 +348,18 @@ class ScriptedExpert:
     def subtask(self) -> int:
         """Position in the sequence of the subtask being executed (len(sequence) when done)."""
         return self.plan[self.index][0] if self.index < len(self.plan) else (self.plan[-1][0] + 1)
+
+    def snapshot(self) -> tuple:
+        """Where the script is (phase, steps in it, every latched target and orientation), for ``restore``."""
+        return (self.index, self.steps,
+                [(getattr(phase, "_latched", None), getattr(phase.orient, "held", None)) for _, phase in self.plan])
+
+    def restore(self, snap: tuple) -> None:
+        self.index, self.steps, latched = snap
+        for (_, phase), (target, held) in zip(self.plan, latched):
+            phase._latched = target
+            if isinstance(phase.orient, _LatchedOrientation):
+                phase.orient.held = held
 
     def act(self) -> np.ndarray | None:
         if self.steps == 0 and self.index < len(self.plan):
