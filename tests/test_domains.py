@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mdd.cli import eval_main, sweep_main, train_main
-from mdd.tasks import domain_tasks, get_task
+from mdd.tasks import get_task
 from mdd.tasks.base import EVAL_SEED_BASE
 
 

@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-import optuna
 
 from mdd import device as devices, tracking
 from mdd.errors import ConfigError, MddError
