@@ -109,7 +109,7 @@ def demonstrator(task, episodes: int, seed: int, num_envs: int) -> dict:
                                                                     num_envs)}
 
 
-def oracle(run_dir: Path, episodes: int, seed: int, num_envs: int, mlp_steps: int = 0) -> dict:
+def oracle(run_dir: Path, episodes: int, seed: int, num_envs: int, mlp_steps: int = 0, mlp_batch: int = 256) -> dict:
     planner, state, task = _run_parts(run_dir)
     k = Schedule.parse(state["schedule"]).first_jump
 
@@ -121,7 +121,7 @@ def oracle(run_dir: Path, episodes: int, seed: int, num_envs: int, mlp_steps: in
            "diffusion_invdyn": _scores(task, OraclePlanPolicy(diffusion, k, TARGETS), episodes, seed, num_envs)}
     if mlp_steps:
         windows = _run_windows(run_dir, state, planner)
-        net = train_mlp_invdyn(windows, task.act_dim, mlp_steps)
+        net = train_mlp_invdyn(windows, task.act_dim, mlp_steps, batch=mlp_batch)
         norm = planner.norm
 
         @torch.no_grad()
@@ -129,14 +129,15 @@ def oracle(run_dir: Path, episodes: int, seed: int, num_envs: int, mlp_steps: in
             s, t = _state_view(task, planner, obs), _state_view(task, planner, target)
             return net(inverse_dynamics_features(s, t, norm.state_mean, norm.state_std, task.rebase_dims)).numpy()
 
-        out["mlp_invdyn"] = {"steps": mlp_steps, **_scores(task, OraclePlanPolicy(mlp, k, TARGETS), episodes, seed,
+        out["mlp_invdyn"] = {"steps": mlp_steps, "batch": mlp_batch, **_scores(task, OraclePlanPolicy(mlp, k, TARGETS), episodes, seed,
                                                            num_envs)}
     planner.close()
     return out
 
 
 @torch.no_grad()
-def invdyn_errors(run_dir: Path, heldout: str, bc_run: Path | None, mlp_steps: int, samples: int = 4096) -> dict:
+def invdyn_errors(run_dir: Path, heldout: str, bc_run: Path | None, mlp_steps: int, mlp_batch: int = 256,
+                  samples: int = 4096) -> dict:
     planner, state, task = _run_parts(run_dir)
     held = _run_windows(run_dir, state, planner, heldout)
     g = torch.Generator().manual_seed(0)
@@ -155,9 +156,9 @@ def invdyn_errors(run_dir: Path, heldout: str, bc_run: Path | None, mlp_steps: i
            "action_variance_per_dim": [round(float(v), 4) for v in variance],
            "diffusion_invdyn_sampled": row(planner.actions_toward(s_t, s_next))}
     if mlp_steps:
-        net = train_mlp_invdyn(_run_windows(run_dir, state, planner), task.act_dim, mlp_steps)
+        net = train_mlp_invdyn(_run_windows(run_dir, state, planner), task.act_dim, mlp_steps, batch=mlp_batch)
         cond = inverse_dynamics_features(s_t, s_next, planner.norm.state_mean, planner.norm.state_std, task.rebase_dims)
-        out["mlp_invdyn"] = {"steps": mlp_steps, **row(net(cond))}
+        out["mlp_invdyn"] = {"steps": mlp_steps, "batch": mlp_batch, **row(net(cond))}
     if bc_run is not None:
         from mdd.evaluate import load_policy
 
@@ -208,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
             q.add_argument("--num-envs", type=int, default=10)
         if name in ("oracle", "invdyn"):
             q.add_argument("--mlp-steps", type=int, default=0, help="also a plain MLP inverse dynamics, trained this long")
+            q.add_argument("--mlp-batch", type=int, default=256)
         q.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(2)
@@ -215,9 +217,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.probe == "demonstrator":
             result = demonstrator(get_task(args.task), args.episodes, args.seed, args.num_envs)
         elif args.probe == "oracle":
-            result = oracle(args.run_dir, args.episodes, args.seed, args.num_envs, args.mlp_steps)
+            result = oracle(args.run_dir, args.episodes, args.seed, args.num_envs, args.mlp_steps, args.mlp_batch)
         elif args.probe == "invdyn":
-            result = invdyn_errors(args.run_dir, args.heldout, args.bc, args.mlp_steps)
+            result = invdyn_errors(args.run_dir, args.heldout, args.bc, args.mlp_steps, args.mlp_batch)
         else:
             result = zscores(args.run_dir, args.episodes, args.seed, args.num_envs)
     except MddError as exc:
