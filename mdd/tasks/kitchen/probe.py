@@ -82,6 +82,7 @@ class MLPInverseDynamics(nn.Module):
         return self.net(cond)
 
 
+@torch.enable_grad()
 def train_mlp_invdyn(windows: WindowDataset, act_dim: int, steps: int, seed: int = 0,
                      batch: int = 256, lr: float = 1e-3) -> MLPInverseDynamics:
     torch.manual_seed(seed)
