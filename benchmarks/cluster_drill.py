@@ -178,13 +178,15 @@ class Drill:
                 "--runtime-env-agent-port", str(free_port()), "--metrics-export-port", str(free_port()),
                 "--node-manager-port", str(free_port()), "--object-manager-port", str(free_port())]
 
-    def ray_worker(self, address: str, n: int) -> subprocess.Popen:
-        """A worker node in its own mount namespace, the driver's directory an empty tmpfs there."""
+    def ray_worker(self, address: str, n: int, shared: bool = True) -> subprocess.Popen:
+        """A worker node in its own mount namespace, the driver's directory an empty tmpfs there (and,
+        with ``shared=False``, the shared directory too: a node that joined without the mount)."""
         data = self.root / f"worker{n}-data"  # the node's own disk
         data.mkdir()
         ports = " ".join(self._agent_ports())
-        script = (f"mount --make-rprivate / && mount -t tmpfs drill-hidden {self.driver} && "
-                  f"test -z \"$(ls -A {self.driver})\" && cd / && "
+        hidden = [self.driver] + ([] if shared else [self.shared])
+        mounts = " && ".join(f"mount -t tmpfs drill-hidden {d} && test -z \"$(ls -A {d})\"" for d in hidden)
+        script = (f"mount --make-rprivate / && {mounts} && cd / && "
                   f"exec {BIN / 'ray'} start --address {address} --node-ip-address 127.0.0.1 --num-cpus 1 "
                   f"--disable-usage-stats --block {ports}")
         proc = subprocess.Popen(["unshare", "-m", "bash", "-c", script],
@@ -192,6 +194,15 @@ class Drill:
                                 stderr=subprocess.STDOUT, start_new_session=True)
         self.workers.append(proc)
         return proc
+
+    def node_files(self, proc: subprocess.Popen, dirs: list[Path]) -> dict[str, list[str]]:
+        """The files under ``dirs`` as the node of ``proc`` (its own mount namespace) sees them."""
+        pids = self.namespace_pids(proc)
+        if not pids:
+            raise DrillFailed("node 3 is not running")
+        view = Path(f"/proc/{pids[-1]}/root")
+        return {str(d): sorted(str(p.relative_to(view / d.relative_to("/"))) for p in (view / d.relative_to("/")).rglob("*"))
+                for d in dirs}
 
     def nodes_alive(self, address: str) -> int:
         code = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False, configure_logging=False); "
@@ -384,6 +395,8 @@ def run(args) -> dict:
             return None
 
         victim, seen_step = wait_for("a trial mid-training on the worker node", worker_trial_mid_training, 300, 0.2)
+        third = drill.ray_worker(address, 3, shared=False)  # joins the running sweep, without the shared dir
+        wait_for("3 Ray nodes", lambda: drill.nodes_alive(address) == 3, 90, every=2)
         pids = drill.namespace_pids(first)
         for pid in pids:
             try:
@@ -394,7 +407,18 @@ def run(args) -> dict:
         killed_at = checkpoint_step(victim)  # its last checkpoint, final now
         before = counts(f"{pg}/optuna", tracking)
         print(f"3. SIGKILL to all {len(pids)} processes of worker node 1 while trial {victim.name} trained "
-              f"(checkpoint at step {killed_at}); at the kill: {before}; starting worker node 2", flush=True)
+              f"(checkpoint at step {killed_at}); at the kill: {before}", flush=True)
+        # The killed worker restarts on node 3, which joined without the shared directory: it must
+        # refuse the trial before writing anything, and take no more of this sweep's trials.
+        def refused_by_node3():
+            if proc.poll() is not None:
+                raise DrillFailed("the sweep ended before node 3 refused a trial:\n" + "".join(output[-20:]))
+            return "refused by its node" in "".join(output)
+
+        wait_for("the killed trial refused by node 3", refused_by_node3, 240, 1)
+        third_view = drill.node_files(third, [drill.driver, drill.shared, drill.root / "worker3-data"])
+        print(f"   node 3 refused it: {[line.strip() for line in output if 'refused by its node' in line][0][:200]}; "
+              "starting worker node 2", flush=True)
         drill.ray_worker(address, 2)
         try:
             proc.wait(timeout=600)
@@ -412,12 +436,12 @@ def run(args) -> dict:
         import optuna
 
         study = optuna.load_study(study_name="mdd-maze2d", storage=f"{pg}/optuna")
-        counted = [t for t in study.trials if "constraint" not in t.user_attrs]  # resampled ones never train
+        # resampled ones never train; an interrupted one (its worker lost, its node unfit) ran on as a new number
+        counted = [t for t in study.trials if "constraint" not in t.user_attrs and "interrupted" not in t.user_attrs]
         states = [t.state.name for t in counted]
         schedules = [t.user_attrs.get("schedule") for t in counted]
         check(states == ["COMPLETE"] * TRIALS and len(set(schedules)) == TRIALS,
               f"every trial COMPLETE exactly once in Optuna: {dict(zip(schedules, states))}")
-        trained = [t.number for t in counted if "duplicate_of" not in t.user_attrs]
         from mlflow.tracking import MlflowClient
 
         client = MlflowClient(tracking_uri=tracking)
@@ -425,25 +449,39 @@ def run(args) -> dict:
         runs = client.search_runs([exp.experiment_id], max_results=1000)
         trial_runs = [r for r in runs if r.data.tags.get("mdd.kind") == "trial"]
         train_runs = [r for r in runs if r.data.tags.get("mdd.task") and r.data.tags.get("mdd.trial")]
-        per_trial = {n: sum(r.data.tags.get("mdd.trial") == str(n) for r in trial_runs) for n in trained}
-        per_train = {n: sum(r.data.tags.get("mdd.trial") == str(n) for r in train_runs) for n in trained}
-        check(all(v == 1 for v in per_trial.values()), f"one MLflow trial run per trial: {per_trial}")
-        check(all(v == 1 for v in per_train.values()), f"one MLflow training run per trial, task and seed: {per_train}")
+        # a trial's MLflow runs are the ones its folder names (a re-enqueued trial continues them)
+        trained = {t.number: json.loads((Path(t.user_attrs["work_dir"]) / "trial.json").read_text())["mlflow_run_id"]
+                   for t in counted if "duplicate_of" not in t.user_attrs}
+        per_trial = {n: sum(r.info.run_id == rid for r in trial_runs) for n, rid in trained.items()}
+        per_train = {n: sum(r.data.tags.get("mlflow.parentRunId") == rid for r in train_runs) for n, rid in trained.items()}
+        check(all(v == 1 for v in per_trial.values()) and len(trial_runs) == len(trained),
+              f"one MLflow trial run per trial, none more: {per_trial} ({len(trial_runs)} trial runs)")
+        check(all(v == 1 for v in per_train.values()) and len(train_runs) == len(trained),
+              f"one MLflow training run per trial, task and seed: {per_train}")
         check(all(r.info.status == "FINISHED" for r in trial_runs + train_runs), "every MLflow run FINISHED")
         lines = attempts(victim)
         heads = [line for line in lines if " attempt " in line]
         resumes = [line for line in lines if "resumed from step" in line]
         print("     " + "\n     ".join(lines), flush=True)
-        check(len(heads) == 2, f"trial {victim.name} ran twice (killed, then run again on its restarted worker): {len(heads)} attempts")
+        check(len(heads) == 2, f"trial {victim.name} ran twice (killed, then run again on a replacement worker; "
+              f"node 3 refused it before writing a line): {len(heads)} attempts")
         check(any(f"resumed from step {killed_at} " in line for line in resumes),
               f"its second attempt resumed from its last checkpoint, step {killed_at}")
-        number = int(victim.name)
-        run_ids = [r.info.run_id for r in train_runs if r.data.tags.get("mdd.trial") == str(number)]
-        history = client.get_metric_history(run_ids[0], "loss/planner")
-        steps = [m.step for m in history]
-        repeated = sorted({s for s in steps if s <= killed_at and steps.count(s) > 1})
-        check(not repeated and max(steps) == STEPS, f"no step up to {killed_at} logged twice (repeated: {repeated}); "
-              f"training reached step {max(steps)}")
+        victim_run = json.loads((victim / "trial.json").read_text())["mlflow_run_id"]
+        (train_run,) = [r for r in train_runs if r.data.tags.get("mlflow.parentRunId") == victim_run]
+        repeated = {}
+        for key in ("loss/planner", "loss/critic", "loss/invdyn", "lr"):
+            steps = [m.step for m in client.get_metric_history(train_run.info.run_id, key)]
+            repeated[key] = sorted({s for s in steps if steps.count(s) > 1})
+            check(max(steps) == STEPS, f"{key}: training reached step {max(steps)} of {STEPS}")
+        check(not any(repeated.values()), f"no metric step of the killed trial's training run logged twice, over its "
+              f"whole history (the killed attempt logged past its checkpoint at {killed_at}): {repeated}")
+        refusals = [line.strip() for line in text.splitlines() if "refused by its node" in line]
+        check(bool(refusals) and all("not this sweep's trial root" in line for line in refusals),
+              f"node 3 refused {len(refusals)} trial(s), for the missing shared directory")
+        check(not any(third_view.values()), f"nothing written on node 3 (its data dir and its view of the driver's "
+              f"and the shared directories): {third_view}")
+        report.update(node3_refused=len(refusals), node3_files=third_view)
         leaks = holding(drill.token, [drill.driver, drill.shared, root / "mlartifacts", root / "home"]) + (
             ["the sweep's output"] if drill.token in text else [])
         check(not leaks, f"the Ray token is in no file the sweep wrote and not in its output: {leaks[:5]}")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from mdd.config import Config
-from mdd.diffusion import DDPM, EMA, VPSDE
-from mdd.models import DiTPlanner, HorizonCritic, InverseDynamicsMLP
+from mdd.diffusion import DDPM, EMA, VPSDE, Regression
+from mdd.models import DiTPlanner, HorizonCritic, InverseDynamicsMLP, InverseDynamicsRegressor
 from mdd.schedule import Schedule
 
 
@@ -19,11 +19,15 @@ class Agent:
             offsets = torch.as_tensor(schedule.offsets)
             self.planner = DiTPlanner(obs_dim, offsets, p.d_model, p.depth, p.cond_dim, p.time_embedding)
             self.critic = HorizonCritic(obs_dim, offsets, c.d_model, c.depth, p.time_embedding)
-            self.invdyn = InverseDynamicsMLP(act_dim, 2 * obs_dim, i.hidden, i.layers, i.emb_dim)
+            if i.kind == "regression":
+                self.invdyn = InverseDynamicsRegressor(act_dim, 2 * obs_dim, i.hidden, i.layers)
+            else:
+                self.invdyn = InverseDynamicsMLP(act_dim, 2 * obs_dim, i.hidden, i.layers, i.emb_dim)
             self.planner_ema = EMA(self.planner, p.ema)
             self.invdyn_ema = EMA(self.invdyn, i.ema)
             self.sde = VPSDE()
-            self.ddpm = DDPM(i.steps)
+            # how the inverse dynamics is trained and sampled (``invdyn.kind``)
+            self.action_process = Regression() if i.kind == "regression" else DDPM(i.steps)
 
     def parameter_counts(self) -> dict[str, int]:
         count = lambda m: sum(x.numel() for x in m.parameters())

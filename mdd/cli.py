@@ -316,6 +316,11 @@ def sweep_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--storage-path", type=Path, default=None, metavar="DIR",
                         help="a directory every node mounts: trial directories, checkpoints and datasets live there "
                              "(needed on a cluster of several nodes)")
+    parser.add_argument("--wait-for-nodes", type=float, default=0.0, metavar="SECONDS",
+                        help="a cluster short of --workers' CPUs/GPUs: wait this long for nodes to join (default: "
+                             "refuse at once)")
+    parser.add_argument("--pending-timeout", type=float, default=None, metavar="SECONDS",
+                        help="give up a trial whose worker no node has room for after this long (default 900)")
     parser.add_argument("--no-ray", action="store_true", help="run trials one by one in this process")
     parser.add_argument("--no-mlflow", action="store_true", help="track nothing in MLflow")
     _add_device(parser, "where the trials train and evaluate (auto: CUDA when the Ray cluster has GPUs; "
@@ -346,7 +351,12 @@ def sweep_main(argv: list[str] | None = None) -> int:
         opts = SweepOptions(domain=args.domain, trials=args.trials, space=space, out=out, workers=args.workers,
                             seeds=args.seeds, resume=args.resume, address=args.address, storage=args.storage,
                             use_ray=not args.no_ray, seed=args.seed, track=not args.no_mlflow, overrides=overrides,
-                            tasks=args.tasks.split(",") if args.tasks else None, storage_path=args.storage_path)
+                            tasks=args.tasks.split(",") if args.tasks else None, storage_path=args.storage_path,
+                            wait_for_nodes=args.wait_for_nodes)
+        if args.pending_timeout is not None:
+            if args.pending_timeout <= 0:
+                raise ConfigError(f"--pending-timeout {args.pending_timeout:g} must be > 0")
+            opts.pending_timeout = args.pending_timeout
 
         def ensure_dataset(task, root: Path | None):
             """Before any worker starts: the dataset exists and the references can train on it."""

@@ -20,6 +20,7 @@ GEMM_LIBRARIES = ("timed", "mkl", "onednn")  # plan.gemm (mdd.cpu_gemm)
 SOLVERS = ("ddim", "dpm++2m")
 FREEZE = ("auto", "on", "off")
 TIME_EMBEDDINGS = ("dv", "index", "offset")
+INVDYN_KINDS = ("diffusion", "regression")
 
 
 @dataclass
@@ -47,6 +48,9 @@ class CriticConfig:
 
 @dataclass
 class InvDynConfig:
+    # "diffusion" (DV: a DDPM over the action) or "regression" (an MLP from (s_t, s_{t+K_1}) straight to
+    # a_t, trained by MSE, as DiffuserLite's; learns from far fewer samples, reports/kitchen.md).
+    kind: str = "diffusion"
     hidden: int = 256
     layers: int = 3
     emb_dim: int = 64
@@ -304,7 +308,7 @@ def _check(cfg: Config) -> None:
             raise ConfigError(f"config value {key}={d} must be a multiple of 32 (heads = d_model/64)")
     choices = {"train.precision": (cfg.train.precision, PRECISIONS), "plan.precision": (cfg.plan.precision, PRECISIONS),
                "plan.solver": (cfg.plan.solver, SOLVERS), "plan.gemm": (cfg.plan.gemm, GEMM_LIBRARIES),
-               "plan.freeze": (cfg.plan.freeze, FREEZE),
+               "plan.freeze": (cfg.plan.freeze, FREEZE), "invdyn.kind": (cfg.invdyn.kind, INVDYN_KINDS),
                "critic.lr_schedule": (cfg.critic.lr_schedule, ("constant", "cosine"))}
     for key, (value, allowed) in choices.items():
         if value not in allowed:

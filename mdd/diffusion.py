@@ -157,6 +157,29 @@ class DDPM:
         return a.clamp(-self.clip, self.clip)
 
 
+class Regression:
+    """The inverse dynamics without diffusion: the network maps the condition to the action, trained by
+    MSE; the same calls as ``DDPM`` (no randomness drawn, sampling is one forward pass)."""
+
+    def __init__(self, clip: float = 1.0):
+        self.clip = clip
+
+    def draw(self, a0: torch.Tensor, generator: torch.Generator | None = None) -> tuple:
+        return ()
+
+    def denoising_loss(self, model: nn.Module, a0: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return F.mse_loss(model(cond).float(), a0)
+
+    def loss(self, model: nn.Module, a0: torch.Tensor, cond: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.denoising_loss(model, a0, cond)
+
+    @torch.no_grad()
+    def sample(self, model: nn.Module, cond: torch.Tensor, act_dim: int, temperature: float = 0.5,
+               generator: torch.Generator | None = None, sampling_steps: int | None = None) -> torch.Tensor:
+        return model(cond).float().clamp(-self.clip, self.clip)
+
+
 class EMA:
     """Exponential moving average of a model's parameters, with the usual warm-up.
 

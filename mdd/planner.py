@@ -102,7 +102,7 @@ class MCSSPlanner:
         cond = inverse_dynamics_features(obs, target, self.norm.state_mean, self.norm.state_std, self.rebase_dims)
         inv = self.agent.cfg.invdyn
         with accel.autocast(self.dtype, self.device):
-            return self.agent.ddpm.sample(self.invdyn, cond, self.agent.act_dim, inv.temperature,
+            return self.agent.action_process.sample(self.invdyn, cond, self.agent.act_dim, inv.temperature,
                                           self.generator, inv.sampling_steps)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:

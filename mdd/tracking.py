@@ -123,6 +123,13 @@ class Tracker:
             _retrying(client().log_batch, self.run_id,
                       metrics=[Metric(k, float(v), now, step or 0) for k, v in values.items()])
 
+    def last_step(self, key: str) -> int:
+        """The highest step at which ``key`` was logged to this run (-1 if never, or tracking off)."""
+        if not self.run_id:
+            return -1
+        history = _retrying(client().get_metric_history, self.run_id, key)
+        return max((m.step for m in history), default=-1)
+
     def tags(self, values: dict[str, str]) -> None:
         if self.run_id:
             from mlflow.entities import RunTag
@@ -180,6 +187,24 @@ def _exists(c, run_id: str) -> bool:
         if "RESOURCE_DOES_NOT_EXIST" in str(getattr(exc, "error_code", "")) or "not found" in str(exc).lower():
             return False
         raise
+
+
+def kill_open_runs(parent_run_id: str) -> int:
+    """Mark every RUNNING run nested under ``parent_run_id`` (at any depth) KILLED; how many were."""
+    c = client()
+    parent = _retrying(c.get_run, parent_run_id)
+    killed, parents = 0, [parent_run_id]
+    while parents:
+        ids = ", ".join(f"'{p}'" for p in parents[:100])
+        parents = parents[100:]
+        children = _retrying(c.search_runs, [parent.info.experiment_id],
+                             filter_string=f"tags.`{PARENT_TAG}` IN ({ids})", max_results=5000)
+        for child in children:
+            parents.append(child.info.run_id)
+            if child.info.status == "RUNNING":
+                _retrying(c.set_terminated, child.info.run_id, status="KILLED")
+                killed += 1
+    return killed
 
 
 def log_to_run(run_id: str, values: dict[str, float], tags: dict[str, str] | None = None,

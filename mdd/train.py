@@ -62,7 +62,8 @@ Batch = tuple[torch.Tensor, ...]
 class IterationLosses(nn.Module):
     """One iteration's losses, each network's from its own batch; a batch given as None is skipped.
 
-    planner: (plans, t, noise); critic: (plans, values); invdyn: (actions, cond, k, noise). The
+    planner: (plans, t, noise); critic: (plans, values); invdyn: (actions, cond, *its randomness:
+    DDPM steps and noise, none for a regression inverse dynamics). The
     randomness is drawn outside (eagerly, in the generator's order), so the compiled graph holds
     only deterministic work: the noising, the three networks and their MSEs. The networks'
     parameters are disjoint, so one backward of the summed losses gives each its own gradient.
@@ -71,7 +72,7 @@ class IterationLosses(nn.Module):
     def __init__(self, agent: Agent):
         super().__init__()
         self.planner, self.critic, self.invdyn = agent.planner, agent.critic, agent.invdyn
-        self.sde, self.ddpm = agent.sde, agent.ddpm
+        self.sde, self.action_process = agent.sde, agent.action_process
 
     def forward(self, planner: Batch | None, critic: Batch | None, invdyn: Batch | None) -> dict[str, torch.Tensor]:
         out = {}
@@ -81,8 +82,8 @@ class IterationLosses(nn.Module):
             plans, values = critic
             out["loss/critic"] = F.mse_loss(self.critic(plans).float(), values)
         if invdyn is not None:
-            actions, cond, k, noise = invdyn
-            out["loss/invdyn"] = self.ddpm.denoising_loss(self.invdyn, actions, cond, k, noise)
+            actions, cond, *randomness = invdyn
+            out["loss/invdyn"] = self.action_process.denoising_loss(self.invdyn, actions, cond, *randomness)
         return out
 
 
@@ -154,7 +155,7 @@ class Trainer:
         g = self.generator
         starts = self.windows.sample_policy_starts(self.cfg.invdyn.batch_size or self.cfg.train.batch_size, g)
         cond, actions = self.windows.inverse_dynamics_batch(starts)
-        return (actions, cond, *self.agent.ddpm.draw(actions, g))
+        return (actions, cond, *self.agent.action_process.draw(actions, g))
 
     def _update(self, *batches: Batch | None) -> dict[str, torch.Tensor]:
         """One Adam step of each network whose batch is given, on its loss."""
@@ -309,6 +310,9 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
         _write_json(run_dir / RUN_FILE, info)
         if state is None:
             tracker.metrics(trainer.parameter_counts(), step=0)
+        # A retried run resumes at its checkpoint, but the attempt that died may have logged steps
+        # after it: those steps are computed again (the same numbers) and not logged twice.
+        logged = tracker.last_step("lr") if state is not None else -1
         bar = tqdm(total=total, initial=trainer.step, desc=f"train {task.name} {label}",
                    disable=not progress, mininterval=1.0)
         sums: dict[str, torch.Tensor] = {}
@@ -320,7 +324,8 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
             bar.update(1)
             if trainer.step % cfg.train.log_every == 0 or trainer.step == last:
                 losses = {k: v.item() / counts[k] for k, v in sums.items()}  # the one host sync per interval
-                tracker.metrics(losses | {"lr": trainer.lr()}, step=trainer.step)
+                if trainer.step > logged:
+                    tracker.metrics(losses | {"lr": trainer.lr()}, step=trainer.step)
                 bar.set_postfix({k.split("/")[1]: f"{v:.3f}" for k, v in losses.items()})
                 sums, counts = {}, {}
             if trainer.step % cfg.train.checkpoint_every == 0 or trainer.step == last:

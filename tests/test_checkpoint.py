@@ -155,7 +155,7 @@ def test_one_backward_of_the_summed_losses_is_three_separate_updates(umaze_datas
         for _ in range(2):
             cond, actions = w.inverse_dynamics_batch(w.sample_policy_starts(cfg.train.batch_size, g))
             separate.opt_invdyn.zero_grad()
-            loss_invdyn = a.ddpm.loss(a.invdyn, actions, cond, g)
+            loss_invdyn = a.action_process.loss(a.invdyn, actions, cond, g)
             loss_invdyn.backward()
             separate.opt_invdyn.step()
             separate.sched_invdyn.step()

@@ -359,3 +359,41 @@ def test_an_authentication_error_behind_a_bare_connection_error_is_named():
     except ConnectionError as exc:
         line = workers.connect_error("10.0.0.1:6379", exc)
     assert "refused this driver's token" in line and "RAY_AUTH_TOKEN_PATH" in line
+
+
+def test_a_trial_on_a_node_without_the_sweeps_root_fails_before_writing_anything(tmp_path, umaze_dataset_path,
+                                                                                 monkeypatch):
+    """A node that joined later without the shared --storage-path (or with another sweep's, or without
+    the sweep's MLflow store) refuses the trial loudly, and leaves no file behind."""
+    import pickle
+
+    from mdd import tracking
+    from mdd.sweep.trial import NodeUnfit
+
+    task = get_task("maze2d-umaze")
+    ref = DatasetRef.of(task, storage.load(umaze_dataset_path), str(umaze_dataset_path))
+    root = tmp_path / "trials"
+    spec = TrialSpec(number=3, schedule="15x31", tasks=[task.name], datasets={task.name: ref}, profile="smoke",
+                     rungs=1, episodes=1, work_dir=str(root / "0003"), track=False, sweep_id="abc",
+                     marker=str(root / ".sweep"))
+    with pytest.raises(NodeUnfit, match="is not this sweep's trial root here \\(no sweep marker\\)") as err:
+        run_trial(spec)
+    assert not root.exists()
+    unfit = pickle.loads(pickle.dumps(err.value))  # it crosses Ray's process boundary whole
+    assert isinstance(unfit, NodeUnfit) and unfit.node == err.value.node and unfit.why == err.value.why
+    root.mkdir()
+    (root / ".sweep").write_text("another")
+    with pytest.raises(NodeUnfit, match="another sweep's marker"):
+        run_trial(spec)
+    assert sorted(p.name for p in root.iterdir()) == [".sweep"]
+    (root / ".sweep").write_text("abc")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'elsewhere' / 'mlflow.db'}")
+    spec.track, spec.parent_run_id = True, "0123456789abcdef"
+    with pytest.raises(NodeUnfit, match="does not exist here: a sweep across nodes logs to an MLflow server"):
+        run_trial(spec)
+    assert not (tmp_path / "elsewhere").exists()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    tracking.client().search_experiments()  # the store exists, but not the sweep's run
+    with pytest.raises(NodeUnfit, match="has no run 0123456789abcdef"):
+        run_trial(spec)
+    assert sorted(p.name for p in root.iterdir()) == [".sweep"]

@@ -1,4 +1,5 @@
 import torch
+import pytest
 
 from mdd.diffusion import DDPM, EMA, VPSDE
 
@@ -129,3 +130,43 @@ def test_ema_warms_up_then_tracks():
     other = EMA(torch.nn.Linear(1, 1, bias=False), decay=0.9999)
     other.load_state_dict(state)
     assert other.updates == 201 and torch.equal(other.model.weight, ema.model.weight)
+
+
+def test_a_regression_inverse_dynamics_is_one_clipped_forward_pass_trained_by_mse():
+    from mdd.diffusion import Regression
+    from mdd.models import InverseDynamicsRegressor
+
+    torch.manual_seed(0)
+    net = InverseDynamicsRegressor(act_dim=2, cond_dim=4, hidden=32, layers=2)
+    reg = Regression()
+    cond = torch.randn(256, 4)
+    target = torch.tanh(cond[:, :2] - 0.5 * cond[:, 2:])  # a function of the condition alone
+    assert reg.draw(target) == ()  # nothing random: the training stream draws nothing for it
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    first = float(reg.loss(net, target, cond))
+    for _ in range(300):
+        loss = reg.loss(net, target, cond)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.05 * first
+    a = reg.sample(net, cond, act_dim=2, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, reg.sample(net, cond, act_dim=2, generator=torch.Generator().manual_seed(2)))
+    torch.testing.assert_close(a, net(cond).detach())
+    assert a.abs().max() <= 1.0
+
+
+def test_the_inverse_dynamics_kind_is_a_config_choice():
+    from mdd.agent import Agent
+    from mdd.config import resolve
+    from mdd.diffusion import Regression
+    from mdd.errors import ConfigError
+    from mdd.models import InverseDynamicsRegressor
+    from mdd.schedule import Schedule
+
+    cfg = resolve("smoke", overrides={"invdyn.kind": "regression"})
+    agent = Agent(cfg, Schedule.parse("4x3"), 5, 2)
+    assert isinstance(agent.invdyn, InverseDynamicsRegressor) and isinstance(agent.action_process, Regression)
+    assert isinstance(Agent(resolve("smoke"), Schedule.parse("4x3"), 5, 2).action_process, DDPM)
+    with pytest.raises(ConfigError, match="invdyn.kind='flow': use one of diffusion, regression"):
+        resolve("smoke", overrides={"invdyn.kind": "flow"})

@@ -2,6 +2,6 @@
 
 from mdd.models.critic import HorizonCritic
 from mdd.models.dit import DiTPlanner
-from mdd.models.inverse_dynamics import InverseDynamicsMLP
+from mdd.models.inverse_dynamics import InverseDynamicsMLP, InverseDynamicsRegressor
 
-__all__ = ["DiTPlanner", "HorizonCritic", "InverseDynamicsMLP"]
+__all__ = ["DiTPlanner", "HorizonCritic", "InverseDynamicsMLP", "InverseDynamicsRegressor"]

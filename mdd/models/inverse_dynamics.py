@@ -1,4 +1,4 @@
-"""Denoiser of the diffusion inverse dynamics model: an MLP over (noisy action, step, condition)."""
+"""Inverse dynamics networks: DV's DDPM denoiser over (noisy action, step, condition), and a plain regressor."""
 
 from __future__ import annotations
 
@@ -24,3 +24,19 @@ class InverseDynamicsMLP(nn.Module):
     def forward(self, noisy_action: torch.Tensor, step: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         emb = self.step_mlp(sinusoidal(step, self.emb_dim, integer_frequencies=True))  # as DV's code computes it
         return self.body(torch.cat([noisy_action, emb, cond], dim=-1))
+
+
+class InverseDynamicsRegressor(nn.Module):
+    """a_t in [-1, 1] straight from (s_t, s_{t+K_1}) features: the MLP of the diffusion model's body,
+    without the noisy action and step, ending in tanh."""
+
+    def __init__(self, act_dim: int, cond_dim: int, hidden: int = 256, layers: int = 3):
+        super().__init__()
+        dims = [cond_dim] + [hidden] * layers
+        body: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            body += [nn.Linear(a, b), nn.Mish()]
+        self.body = nn.Sequential(*body, nn.Linear(hidden, act_dim), nn.Tanh())
+
+    def forward(self, cond: torch.Tensor) -> torch.Tensor:
+        return self.body(cond)

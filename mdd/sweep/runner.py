@@ -34,13 +34,16 @@ from mdd.paths import default_tracking_uri
 from mdd.redact import PASSWORD_ENV, redact, with_password, without_password
 from mdd.schedule import Schedule
 from mdd.sweep import prewarm
+from mdd.sweep.lease import Lease
 from mdd.sweep.space import ConstraintViolation, SearchSpace
 from mdd.sweep.results import Heartbeat, counted_trials, expected_remaining, ranked
 from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
-from mdd.sweep.workers import RayCluster, RayExecutor, WorkerLost, start_workers, trial_device
+from mdd.sweep.workers import (PENDING_TIMEOUT, RayCluster, RayExecutor, WorkerLost, start_workers,
+                                trial_device)
 from mdd.tasks import domain_tasks
 
 SWEEP_FILE = "sweep.json"
+MARKER_FILE = ".sweep"  # in the trial root: the sweep's id
 MAX_RESAMPLES = 200  # consecutive constraint violations before the space is declared impossible
 MAX_REQUEUES = 2  # times a schedule whose worker was lost (its retries spent) is enqueued again
 
@@ -62,6 +65,8 @@ class SweepOptions:
     overrides: dict[str, Any] = field(default_factory=dict)
     tasks: list[str] | None = None  # a subset of the domain's tasks (default: all of them)
     storage_path: Path | None = None  # a directory every node mounts: trial dirs and datasets live there
+    wait_for_nodes: float = 0.0  # seconds to wait for a cluster to grow to --workers' resources
+    pending_timeout: float = PENDING_TIMEOUT  # seconds a trial may wait for its worker to be placed
 
     def domain_tasks(self):
         tasks = domain_tasks(self.domain)
@@ -115,7 +120,10 @@ class LocalReporter:
 
 
 class Executor(Protocol):
-    """Runs trial specs; ``poll`` returns finished (number, result-or-exception) pairs."""
+    """Runs trial specs; ``poll`` returns finished (number, result-or-exception) pairs; ``slots``
+    is how many trials it can hold at once (workers given up on leave it)."""
+
+    slots: int
 
     def submit(self, spec: TrialSpec) -> None: ...
 
@@ -127,8 +135,8 @@ class Executor(Protocol):
 class InProcessExecutor:
     """Sequential, in the driver's process: for debugging and tests (``--no-ray``)."""
 
-    def __init__(self, reporter: LocalReporter):
-        self.reporter, self.pending = reporter, []
+    def __init__(self, reporter: LocalReporter, slots: int = 1):
+        self.reporter, self.pending, self.slots = reporter, [], slots
 
     def submit(self, spec: TrialSpec) -> None:
         self.pending.append(spec)
@@ -232,7 +240,8 @@ def _prepare_dir(opts: SweepOptions) -> tuple[dict, str]:
     meta = {"domain": opts.domain, "study_name": f"mdd-{opts.domain}", "storage": without_password(storage),
             "space": opts.space.source, "profile": opts.space.profile, "seeds": opts.seeds, "settings": _settings(opts),
             "created": created, "mlflow_run_id": None, "work_root": str(work_root.resolve()),
-            "storage_path": str(opts.storage_path.resolve()) if opts.storage_path else None}
+            "storage_path": str(opts.storage_path.resolve()) if opts.storage_path else None,
+            "sweep_id": secrets.token_hex(8)}
     return meta, storage
 
 
@@ -252,6 +261,7 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
     if opts.trials < 1 or opts.workers < 1 or opts.seeds < 1:
         raise ConfigError("--trials, --workers and --seeds must be >= 1")
     profile_cfg = resolve(space.profile, tasks[0].overrides_for(space.profile), {**space.overrides, **opts.overrides})
+    _stop_on_sigterm()
     cpus = max(1, profile_cfg.train.threads)
     if opts.use_ray and not (opts.address or os.environ.get("RAY_ADDRESS")):
         _start_kernel_build(profile_cfg)
@@ -260,10 +270,29 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
         if cluster is not None:
             check_cluster(opts, cluster)
         device, gpus = trial_device(profile_cfg, cluster)
+        if cluster is not None:
+            cluster.check_capacity(opts.workers, cpus, gpus, opts.wait_for_nodes, echo)
         return _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, gpus)
     finally:
         if cluster is not None:
             cluster.shutdown()
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM: stop as Ctrl-C does (running trials failed and re-enqueued, open runs KILLED)."""
+
+
+def _stop_on_sigterm() -> None:
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def handler(signum, frame):
+        raise Stopped()
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 def _start_kernel_build(cfg) -> None:
@@ -287,7 +316,7 @@ def _start_kernel_build(cfg) -> None:
 
 
 def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, gpus) -> optuna.Study:
-    space, tasks = opts.space, opts.domain_tasks()
+    space = opts.space
     meta, storage = _prepare_dir(opts)
     try:
         study = optuna.create_study(study_name=meta["study_name"], storage=storage, direction="maximize",
@@ -300,6 +329,12 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
                 if "password" in str(exc).lower() else "")
         raise MddError(f"cannot open Optuna storage {redact(storage)} ({exc.__class__.__name__}){hint}") from None
 
+    with Lease(study):  # before anything touches the study's trials
+        return _run_leased(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, gpus, study, meta)
+
+
+def _run_leased(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, gpus, study, meta) -> optuna.Study:
+    space, tasks = opts.space, opts.domain_tasks()
     refs = references(tasks)
     if opts.resume:  # a restarted seeded sampler would replay the proposals it made before the kill
         study.sampler = _sampler(space, opts.seed + len(study.trials))
@@ -314,6 +349,10 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
             _requeue(study, t)
             echo(f"trial {t.number} ({t.user_attrs.get('schedule', '?')}) was interrupted: re-enqueued")
 
+    # The trials check, on their nodes, that their root is this one (mdd.sweep.trial.check_node).
+    meta.setdefault("sweep_id", secrets.token_hex(8))  # sweeps started before the check had none
+    marker = Path(meta["work_root"]) / MARKER_FILE
+    atomic.write_text(marker, meta["sweep_id"])
     root = Path(meta["storage_path"]) / "datasets" if meta.get("storage_path") else None
     datasets = {t.name: ensure_dataset(t, root) for t in tasks}
     # Started now (not before the datasets exist: a generation holds no cluster resources), they warm
@@ -329,9 +368,13 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         meta["mlflow_run_id"] = parent.run_id
         _write_meta(opts.out, meta)
         reporter = LocalReporter(study)
-        executor: Executor = (RayExecutor(cluster, reporter, workers, echo)
+        compiled = compiled_on_cpu
+        executor: Executor = (RayExecutor(cluster, reporter, workers, echo,
+                                          spawn=lambda exclude: start_workers(cluster, 1, cpus, gpus, compiled,
+                                                                              opts.track, exclude)[0],
+                                          pending_timeout=opts.pending_timeout)
                               if cluster is not None
-                              else InProcessExecutor(reporter))
+                              else InProcessExecutor(reporter, opts.workers))
         if cluster is not None:
             first = tasks[0]
             executor.prewarm(prewarm.plan(
@@ -342,11 +385,28 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
         running: dict[int, tuple[optuna.trial.Trial, str, float]] = {}
         try:
             _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, echo,
-                   profile_cfg, Path(meta["work_root"]))
+                   profile_cfg, Path(meta["work_root"]), meta["sweep_id"])
+        except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (Stopped)
+            executor.shutdown()
+            _stop_running(study, running, parent.run_id if opts.track else None, echo)
+            raise
         finally:
             executor.shutdown()
         _summary_metrics(study, parent)
     return study
+
+
+def _stop_running(study, running: dict, parent_run_id: str | None, echo) -> None:
+    """A driver told to stop: its running trials FAIL (re-enqueued, to continue from their checkpoints
+    on --resume) and their MLflow runs KILLED, rather than left RUNNING."""
+    for number, (trial, schedule, _) in list(running.items()):
+        trial.set_user_attr("interrupted", True)
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        _requeue(study, study.get_trials(deepcopy=False)[number])
+    killed = tracking.kill_open_runs(parent_run_id) if parent_run_id else 0
+    echo(f"stopped: {len(running)} running trial(s) marked failed and re-enqueued for --resume, "
+         f"{killed} MLflow run(s) marked KILLED")
+    running.clear()
 
 
 def _requeue(study: optuna.Study, t) -> None:
@@ -358,13 +418,13 @@ def _requeue(study: optuna.Study, t) -> None:
 
 
 def _drive(study, space, opts, executor, reporter, running, datasets, overrides, parent, echo,
-           profile_cfg, work_root: Path) -> None:
+           profile_cfg, work_root: Path, sweep_id: str) -> None:
     """Keep ``opts.workers`` trials in flight until ``opts.trials`` have finished."""
     tasks = [t.name for t in opts.domain_tasks()]
     resamples = 0
     heartbeat = Heartbeat(echo, paired=space.pruner == "wilcoxon")
     while True:
-        while len(counted_trials(study)) + len(running) < opts.trials and len(running) < opts.workers:
+        while len(counted_trials(study)) + len(running) < opts.trials and len(running) < executor.slots:
             trial = study.ask()
             try:
                 # References (DV, the paper's MDD) are trained whatever the space's constraints say.
@@ -401,11 +461,14 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
                              paired=space.pruner == "wilcoxon",
                              episodes=space.episodes or profile_cfg.eval.episodes,
                              work_dir=work_dir, experiment="mdd-sweep", parent_run_id=parent.run_id,
-                             track=opts.track)
+                             track=opts.track, sweep_id=sweep_id, marker=str(work_root / MARKER_FILE))
             reporter.trials[trial.number] = trial
             running[trial.number] = (trial, str(schedule), time.perf_counter())
             executor.submit(spec)
         if not running:
+            if executor.slots < 1 and len(counted_trials(study)) < opts.trials:
+                echo("no worker could be placed on the cluster: the sweep stops here with its trials recorded "
+                     "(those not placed are re-enqueued); --resume once the cluster has room")
             return
         results = executor.poll()
         for number, outcome in results:

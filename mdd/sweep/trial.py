@@ -26,6 +26,7 @@ import numpy as np
 from mdd import atomic, checkpoint, tracking
 from mdd.config import resolve
 from mdd.data.defaults import DatasetRef
+from mdd.errors import MddError
 from mdd.evaluate import evaluate
 from mdd.report.figures import schedule_diagram
 from mdd.schedule import Schedule
@@ -71,6 +72,8 @@ class TrialSpec:
     experiment: str = "mdd-sweep"
     parent_run_id: str | None = None
     track: bool = True
+    sweep_id: str = ""  # with ``marker``: the file under the sweep's trial root that names its sweep
+    marker: str = ""
 
     def save(self, path: Path) -> None:
         atomic.write_json(path, asdict(self), indent=1, sort_keys=True)
@@ -118,6 +121,7 @@ def _summaries(per_task: dict[str, list[float]]) -> tuple[float, float, dict[str
 TRIAL_FILE = "trial.json"
 ATTEMPTS_FILE = "attempts.log"
 SPEC_FILE = "spec.json"
+RUNGS_FILE = "rungs.json"  # each rung's evaluation and the pruner's answer, so a retry does neither again
 
 
 def _node() -> str:
@@ -164,8 +168,50 @@ def _checkpoint_step(run_dir: Path) -> int | None:
     return int(checkpoint.load(path)["step"]) if path.exists() else None
 
 
+class NodeUnfit(MddError):
+    """The node a trial landed on cannot serve its sweep (checked before the trial writes anything)."""
+
+    def __init__(self, node: str, why: str):
+        super().__init__(f"node {node} ({socket.gethostname()}): {why}")
+        self.node, self.why = node, why
+
+    def __reduce__(self):  # crosses Ray's process boundary intact
+        return NodeUnfit, (self.node, self.why)
+
+
+def check_node(spec: TrialSpec) -> None:
+    """On the node that runs the trial, before it writes anything: the trial root is the one the driver
+    wrote its marker into (the shared --storage-path, mounted at the same path) and the MLflow store is
+    the one that holds the sweep's run. A node that joined later without them fails loudly."""
+    node = _node()
+    if spec.marker:
+        marker = Path(spec.marker)
+        try:
+            seen = marker.read_text().strip()
+        except OSError:
+            seen = None
+        if seen != spec.sweep_id:
+            what = "no sweep marker" if seen is None else "another sweep's marker"
+            raise NodeUnfit(node, f"{marker.parent} is not this sweep's trial root here ({what}): mount "
+                                  "--storage-path at the same path on every node")
+    if spec.track and spec.parent_run_id:
+        from mdd.paths import default_tracking_uri
+        from mdd.redact import redact
+
+        uri = default_tracking_uri()
+        if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).exists():
+            raise NodeUnfit(node, f"the MLflow store {uri} does not exist here: a sweep across nodes logs to an "
+                                  "MLflow server (MLFLOW_TRACKING_URI=http://HOST:PORT)")
+        try:
+            tracking.client().get_run(spec.parent_run_id)
+        except Exception as exc:  # noqa: BLE001 (any failure means this node does not see the sweep's store)
+            raise NodeUnfit(node, f"the MLflow store {redact(uri)} has no run {spec.parent_run_id} "
+                                  f"({exc.__class__.__name__}): this node does not log to the sweep's store") from None
+
+
 def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
     start = time.perf_counter()
+    check_node(spec)
     schedule = Schedule.parse(spec.schedule)
     tasks = [get_task(name) for name in spec.tasks]
     for task in tasks:
@@ -190,11 +236,12 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
         for t in tasks:
             for seed in spec.seeds:
                 res = evaluate(work / t.name / f"seed{seed}", episodes, seed=1000 + seed, progress=False,
-                               track=spec.track)
+                               track=spec.track, device=spec.overrides.get("train.device"))
                 per_task[t.name].extend(res.normalized)
         return per_task
 
     run_id = _trial_run_id(work)  # a retried attempt continues the run its first attempt opened
+    rungs = json.loads((work / RUNGS_FILE).read_text()) if (work / RUNGS_FILE).exists() else {}
     with tracking.run(spec.experiment, run_name=f"trial {spec.number} {schedule}", params=params, tags=tags,
                       parent_run_id=spec.parent_run_id, enabled=spec.track, run_id=run_id) as trial_run:
         _save_trial_run_id(work, trial_run.run_id)
@@ -216,15 +263,27 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
                           resume=resumed is not None, profile=spec.profile,
                           dataset_source=spec.datasets[t.name].path, progress=False, track=spec.track,
                           stop_after=stop, experiment=spec.experiment, parent_run_id=trial_run.run_id,
-                          extra_tags={"mdd.trial": str(spec.number), "mdd.seed": str(seed)})
+                          extra_tags={"mdd.trial": str(spec.number), "mdd.seed": str(seed)},
+                          # a resumed trial runs where the sweep runs now, not where its checkpoint did
+                          device_override=spec.overrides.get("train.device"))
             if rung == len(stops) - 1:
                 break
-            per_task = evaluate_all(spec.rung_episodes)
-            value, se, scores = _summaries(per_task)
-            attempt.log(f"rung {rung + 1} at step {stop}: {value:.2f}")
-            trial_run.metrics({"rung/score": value}, step=stop)
-            if reporter is not None and (reporter.report_values(spec.number, episode_steps(rung, per_task)) if spec.paired
-                                         else reporter.report(spec.number, value, rung)):
+            done = rungs.get(str(rung))
+            if done is not None and done["step"] == stop:  # an earlier attempt evaluated and reported it
+                per_task, prune = done["per_task"], done["pruned"]
+                value, se, scores = _summaries(per_task)
+                attempt.log(f"rung {rung + 1} at step {stop}: {value:.2f}, recorded by an earlier attempt")
+            else:
+                per_task = evaluate_all(spec.rung_episodes)
+                value, se, scores = _summaries(per_task)
+                attempt.log(f"rung {rung + 1} at step {stop}: {value:.2f}")
+                trial_run.metrics({"rung/score": value}, step=stop)
+                prune = reporter is not None and bool(
+                    reporter.report_values(spec.number, episode_steps(rung, per_task)) if spec.paired
+                    else reporter.report(spec.number, value, rung))
+                rungs[str(rung)] = {"step": stop, "per_task": per_task, "pruned": prune}
+                atomic.write_json(work / RUNGS_FILE, rungs)
+            if prune:
                 seconds = time.perf_counter() - start
                 trial_run.tags({"mdd.state": "pruned"})
                 trial_run.metrics({"time/seconds": seconds})

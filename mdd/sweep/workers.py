@@ -21,13 +21,18 @@ from mdd import device as devices, tracking
 from mdd.errors import ConfigError, MddError
 from mdd.paths import data_dir, default_tracking_uri
 from mdd.sweep import prewarm
-from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
+from mdd.sweep.trial import NodeUnfit, TrialResult, TrialSpec, run_trial
 
 RETRY_DELAYS = (10.0, 30.0, 60.0)  # seconds before a trial whose worker was lost runs again, per loss
+PENDING_TIMEOUT = 900.0  # seconds a trial may wait for its worker to be placed (--pending-timeout)
 
 
 class WorkerLost(MddError):
     """A trial's worker or node died and its retries are spent: the trial did not fail on its own."""
+
+
+class Unplaced(WorkerLost):
+    """No node had room for a trial's worker within the pending timeout."""
 
 
 class RayCluster:
@@ -61,8 +66,37 @@ class RayCluster:
         except Exception as exc:  # noqa: BLE001 (every way of not joining is the user's to fix)
             raise MddError(connect_error(self.address, exc)) from None
 
+    worker_resources = "its CPUs"  # what one worker holds, set by check_capacity
+
     def nodes(self) -> list[dict]:
         return [n for n in self.ray.nodes() if n.get("Alive")]
+
+    def available(self) -> str:
+        free = self.ray.available_resources()
+        return ", ".join(f"{free.get(k, 0):g} {k}" for k in ("CPU", "GPU") if k == "CPU" or free.get(k))
+
+    def check_capacity(self, count: int, cpus: int, gpus: float, wait: float = 0.0,
+                       echo: Callable[[str], None] = print, every: float = 15.0) -> None:
+        """Refuse, before any trial, ``count`` workers of ``cpus`` CPUs and ``gpus`` GPUs each that the
+        cluster cannot hold; with ``wait`` (a cluster that grows), wait that long for nodes, saying so."""
+        self.worker_resources = f"{cpus} CPU" + (f" and {gpus:g} GPU" if gpus else "")
+        need = {"CPU": count * cpus, "GPU": count * gpus}
+        deadline = time.monotonic() + wait
+        while True:
+            total = self.ray.cluster_resources()
+            short = {k: v for k, v in need.items() if v > 0 and total.get(k, 0) + 1e-9 < v}
+            if not short:
+                return
+            have = ", ".join(f"{total.get(k, 0):g} {k}s" for k in short)
+            missing = " and ".join(f"{v:g} {k}s" for k, v in short.items())
+            left = deadline - time.monotonic()
+            if left <= 0:
+                hint = "; or share GPUs with --set train.gpus=0.5" if "GPU" in short else ""
+                waited = f" after waiting {wait:.0f} s for nodes" if wait else ""
+                raise ConfigError(f"--workers {count} need {missing} ({self.worker_resources} each); the cluster has "
+                                  f"{have}{waited}: lower --workers{hint}, or add nodes (--wait-for-nodes SECONDS)")
+            echo(f"waiting for {missing}: the cluster has {have} ({left:.0f} s left of --wait-for-nodes)")
+            time.sleep(min(every, max(left, 0.1)))
 
     def gpus(self) -> float:
         return float(self.ray.cluster_resources().get("GPU", 0))
@@ -175,11 +209,18 @@ class RayExecutor:
     checkpoints; a trial whose retries are spent comes back as WorkerLost for the driver to re-enqueue.
     """
 
-    def __init__(self, cluster: RayCluster, reporter, workers: list, echo: Callable[[str], None] = print):
+    def __init__(self, cluster: RayCluster, reporter, workers: list, echo: Callable[[str], None] = print,
+                 spawn: Callable[[set], Any] | None = None, pending_timeout: float = PENDING_TIMEOUT):
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         ray = self.ray = cluster.ray
         self.echo = echo
+        self.cluster = cluster
+        self.spawn = spawn  # a replacement worker kept off the given nodes
+        self.pending_timeout = pending_timeout
+        self.unfit: set[str] = set()  # nodes that failed a trial's node check (NodeUnfit)
+        self.slots = len(workers)  # workers alive or restartable; one never placed is given up
+        self.pings: dict[int, tuple[Any, float]] = {}  # id(worker) -> (its ping, when asked): placed yet?
         self.local_reporter = reporter  # the driver's: it alone talks to the study's storage
         node = ray.get_runtime_context().get_node_id()
         self.reporter = ray.remote(num_cpus=0, max_concurrency=1000)(ReportMailbox).options(
@@ -206,7 +247,34 @@ class RayExecutor:
     def _call(self, spec: TrialSpec, handle, losses: int) -> None:
         after = self.barrier if id(handle) not in self.started else []
         self.started.add(id(handle))
+        if id(handle) not in self.pings or losses:  # a new or restarted worker: is it placed?
+            self.pings[id(handle)] = (handle.ping.remote(), time.monotonic())
         self.refs[handle.run.remote(spec, self.reporter, *after)] = (spec, handle, losses)
+
+    def _unplaced(self) -> list:
+        """Trials whose worker no node has had room for within ``pending_timeout``: given up, each
+        with the resources it waits for and what the cluster has free, so the sweep ends, not hangs."""
+        out = []
+        for ref, (spec, handle, losses) in list(self.refs.items()):
+            ping, since = self.pings.get(id(handle), (None, 0.0))
+            if ping is None:
+                continue
+            ready, _ = self.ray.wait([ping], timeout=0)
+            if ready:
+                self.pings[id(handle)] = (None, 0.0)
+                continue
+            waited = time.monotonic() - since
+            if waited < self.pending_timeout:
+                continue
+            self.refs.pop(ref)
+            self.ray.kill(handle, no_restart=True)
+            self.slots -= 1
+            free = self.cluster.available()
+            why = (f"its worker waited {waited:.0f} s for a node with {self.cluster.worker_resources} free "
+                   f"(free now: {free}); {self.slots} worker(s) left")
+            self.echo(f"trial {spec.number:>3} {spec.schedule:<24} not placed: {why}")
+            out.append((spec.number, Unplaced(why)))
+        return out
 
     def poll(self):
         now = time.monotonic()
@@ -232,13 +300,17 @@ class RayExecutor:
         if self.mail in done:
             self._answer(self.ray.get(self.mail))
             self.mail = self.reporter.take.remote()
-        out = []
+        out = self._unplaced()
         for ref in (r for r in done if r in self.refs):
             spec, handle, losses = self.refs.pop(ref)
             try:
                 out.append((spec.number, self.ray.get(ref)))
             except RayTaskError as exc:  # the trial's own error
-                out.append((spec.number, getattr(exc, "cause", None) or exc))
+                cause = getattr(exc, "cause", None) or exc
+                if isinstance(cause, NodeUnfit):
+                    out.append((spec.number, self._retire(spec, handle, cause)))
+                    continue
+                out.append((spec.number, cause))
             except Exception as exc:  # its worker or node was lost
                 why = f"{exc.__class__.__name__}: {str(exc).splitlines()[0][:200]}"
                 if losses < len(RETRY_DELAYS):
@@ -250,6 +322,19 @@ class RayExecutor:
                 out.append((spec.number, WorkerLost(f"{why} (lost {losses + 1} times)")))
             self.idle.append(handle)  # a restarted actor serves the next trial as well
         return out
+
+    def _retire(self, spec: TrialSpec, handle, unfit: "NodeUnfit") -> WorkerLost:
+        """A worker on a node that cannot serve this sweep: it takes no more trials; a replacement is
+        started off every such node, and the trial runs again (re-enqueued, not counted)."""
+        self.ray.kill(handle, no_restart=True)
+        self.unfit.add(unfit.node)
+        self.echo(f"trial {spec.number:>3} {spec.schedule:<24} refused by its node: {unfit}; that node takes no "
+                  "more trials of this sweep")
+        if self.spawn is not None:
+            self.idle.append(self.spawn(self.unfit))
+        else:
+            self.slots -= 1
+        return WorkerLost(f"node {unfit.node} cannot serve this sweep: {unfit.why}")
 
     def _answer(self, requests: list) -> None:
         """The trials' intermediate reports, told to the study here; each trial hears whether to stop."""
@@ -264,14 +349,22 @@ class RayExecutor:
     def shutdown(self) -> None:
         lost = [h for _, _, h, _ in self.waiting]
         for handle in [*self.idle, *(h for _, h, _ in self.refs.values()), *lost, self.reporter]:
-            self.ray.kill(handle)  # on a cluster that outlives the sweep, free the workers' CPUs and GPUs
-        self.idle, self.refs, self.waiting = [], {}, []
+            if handle is not None:
+                self.ray.kill(handle)  # on a cluster that outlives the sweep, free the workers' CPUs and GPUs
+        self.idle, self.refs, self.waiting, self.reporter = [], {}, [], None
 
 
-def start_workers(cluster: RayCluster, count: int, cpus: int, gpus: float, cpu_kernels: bool, track: bool) -> list:
-    """``count`` TrialWorker actors, each holding ``cpus`` CPUs and ``gpus`` GPUs; Ray restarts one whose process dies."""
+def start_workers(cluster: RayCluster, count: int, cpus: int, gpus: float, cpu_kernels: bool, track: bool,
+                  exclude: set | frozenset = frozenset()) -> list:
+    """``count`` TrialWorker actors, each holding ``cpus`` CPUs and ``gpus`` GPUs, on no node in ``exclude``;
+    Ray restarts one whose process dies (with the same placement rule)."""
+    options: dict[str, Any] = {}
+    if exclude:
+        from ray.util.scheduling_strategies import NodeLabelSchedulingStrategy, NotIn
+
+        options["scheduling_strategy"] = NodeLabelSchedulingStrategy(hard={"ray.io/node-id": NotIn(*sorted(exclude))})
     worker = cluster.ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=-1, max_task_retries=0)(TrialWorker)
-    return [worker.remote(cpu_kernels, track) for _ in range(count)]
+    return [worker.options(**options).remote(cpu_kernels, track) for _ in range(count)]
 
 
 class TrialWorker:
@@ -298,6 +391,12 @@ class TrialWorker:
                 kernels.prepare()
         except Exception:  # noqa: BLE001 (see the docstring)
             pass
+
+    def ping(self) -> str:
+        """This worker's node: answered once Ray has placed it (the executor's placement check)."""
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
 
     def prewarm(self, spec: prewarm.Prewarm | None) -> str:
         return prewarm.run(spec) if spec is not None else ""
