@@ -31,6 +31,10 @@ class PlannerConfig:
     # Token positions: "dv" (the index, embedded as DV's code does: one surviving frequency),
     # "index" (the index, full sinusoid) or "offset" (each token's real time offset, full sinusoid).
     time_embedding: str = "dv"
+    # What a plan's tokens are: "state" (DV: each standardized state) or "displacement" (token 0 the
+    # standardized state, token k the move s_{t+o_k} - s_t standardized per token: a 4-step Kitchen
+    # move is 0.2-0.3 of a joint's std, which the state target must copy to better than that).
+    target: str = "state"
     lr: float = 2e-4
     ema: float = 0.9999
 
@@ -99,6 +103,7 @@ class PlanConfig:
     temperature: float = 1.0
     num_envs: int = 50  # environments stepped in parallel during evaluation
     solver: str = "ddim"  # reverse process: "ddim" (DV) or "dpm++2m" (DPM-Solver++ 2M, fewer steps)
+    clip: bool = False  # keep each step's clean estimate inside the data's normalized range (DV: off)
     precision: str = "auto"  # as train.precision; checkpoints are fp32 and evaluate in either
     compile: bool = True  # torch.compile the eval networks
     # CPU: fold the weights into the eval graphs. Frozen graphs recompile in every evaluation (about 9 s
@@ -322,6 +327,8 @@ def _check(cfg: Config) -> None:
     device.check(cfg.train.device)
     if cfg.train.gpus < 0:
         raise ConfigError(f"config value train.gpus={cfg.train.gpus} must be >= 0")
+    if cfg.planner.target not in ("state", "displacement"):
+        raise ConfigError(f"config value planner.target={cfg.planner.target!r}: use one of state, displacement")
     if cfg.planner.time_embedding not in TIME_EMBEDDINGS:
         raise ConfigError(f"config value planner.time_embedding={cfg.planner.time_embedding!r}: "
                           f"use one of {', '.join(TIME_EMBEDDINGS)}")

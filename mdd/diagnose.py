@@ -127,5 +127,6 @@ def diagnose_run(run_dir: str | os.PathLike, dataset: str | None = None, samples
     task = get_task(state["task"])
     data = loaders.load_dataset(dataset, task).with_state(task.state_dims(cfg.data.state))
     windows = WindowDataset(data, Schedule.parse(state["schedule"]), task.value, task.rebase_dims,
+                            target=cfg.planner.target,
                             device=str(planner.device))
     return diagnose(planner, windows, samples, seed, task.name, int(state["step"]))

@@ -58,11 +58,15 @@ class VPSDE:
     @torch.no_grad()
     def sample(self, model: nn.Module, first: torch.Tensor, horizon: int, steps: int,
                temperature: float = 1.0, generator: torch.Generator | None = None,
-               solver: str = "ddim") -> torch.Tensor:
+               solver: str = "ddim", bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Reverse process from t=1 to t_eps; ``first`` (B, D) is clamped at token 0 throughout.
 
         ``ddim`` (eta = 0, DV's default) or ``dpm++2m`` (DPM-Solver++ second-order multistep in the
         data prediction, on the same time grid). The last step reports the clean estimate.
+        ``bounds`` (low, high), each (D,): every step's noise estimate is clipped so that the clean
+        estimate it implies stays inside them (CleanDiffuser's x_min/x_max; DV passes none). An eps
+        error of 0.1 at t = 1 is a clean-estimate error of 15 (alpha = 0.0066), which an undertrained
+        denoiser's few-step samples carry far off the data; the clip keeps them within its range.
         """
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}: use one of {', '.join(SOLVERS)}")
@@ -79,6 +83,8 @@ class VPSDE:
         for i, t in enumerate(times[:-1]):
             (a_now, s_now), (a_next, s_next) = grid[i], grid[i + 1]
             eps = model(x, t_now.fill_(t))
+            if bounds is not None:
+                eps = torch.maximum(torch.minimum(eps, (x - a_now * bounds[0]) / s_now), (x - a_now * bounds[1]) / s_now)
             if i == steps - 1:  # the last step reports the clean estimate x0 = (x - s eps) / a
                 x = torch.add(x, eps, alpha=-s_now).div_(a_now)
             elif solver == "ddim":

@@ -42,11 +42,10 @@ class MCSSPlanner:
 
     def __init__(self, agent: Agent, normalizer: Normalizer, rebase_dims: tuple[int, ...] = (),
                  seed: int = 0, device: str = "cpu", state_dims: tuple[int, ...] | None = None):
-        self.agent, self.norm, self.rebase_dims = agent, normalizer, tuple(rebase_dims)
+        self.agent, self.rebase_dims = agent, tuple(rebase_dims)
         self.state_dims = None if state_dims is None else list(state_dims)  # the task's view of an observation
         self.device = torch.device(device)
-        self.norm.state_mean = self.norm.state_mean.to(self.device)
-        self.norm.state_std = self.norm.state_std.to(self.device)
+        self.norm = normalizer.to(self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         cfg = agent.cfg.plan
         self.dtype = accel.compute_dtype(cfg.precision, self.device)
@@ -60,6 +59,13 @@ class MCSSPlanner:
                            gemm=cfg.gemm, freeze=freeze)
             for m in nets)
         self.batch = 0
+        self.bounds = None
+        if cfg.clip:
+            self.bounds = self.norm.plan_bounds()
+            if self.bounds is None:
+                from mdd.errors import MddError
+
+                raise MddError("plan.clip needs the data's range, which this checkpoint predates: train it again")
 
     def close(self) -> None:
         """Drop this planner's frozen graphs from torch.compile's caches. Each holds these weights as
@@ -77,7 +83,8 @@ class MCSSPlanner:
         first = self.norm.normalize(obs).repeat_interleave(cfg.candidates, dim=0)
         with accel.autocast(self.dtype, self.device):
             plans = self.agent.sde.sample(self.denoiser, first, self.agent.schedule.horizon,
-                                          cfg.sampling_steps, cfg.temperature, self.generator, cfg.solver)
+                                          cfg.sampling_steps, cfg.temperature, self.generator, cfg.solver,
+                                          self.bounds)
             values = self.critic(plans).float().view(n, cfg.candidates)
         return select_best(plans.view(n, cfg.candidates, -1, d), values), values
 
@@ -94,7 +101,7 @@ class MCSSPlanner:
     def first_target(self, obs: torch.Tensor) -> torch.Tensor:
         """The chosen plan's first planned state s_{t+K_1}, in state units."""
         chosen, _ = self.plan(obs)
-        return self.norm.denormalize(chosen[:, 1])
+        return self.norm.decode_plan(chosen[:, :2])[:, 1]
 
     @torch.no_grad()
     def actions_toward(self, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -103,7 +103,8 @@ class Trainer:
         accel.configure_backends(dev, keep_memory=cfg.train.keep_freed_memory)
         self.dtype = accel.compute_dtype(cfg.train.precision, dev)
         dataset = dataset.with_state(task.state_dims(cfg.data.state))
-        self.windows = WindowDataset(dataset, schedule, task.value, task.rebase_dims, device=dev)
+        self.windows = WindowDataset(dataset, schedule, task.value, task.rebase_dims, device=dev,
+                                     target=cfg.planner.target)
         self.agent = Agent(cfg, schedule, dataset.obs_dim, dataset.act_dim, device=dev)
         a = self.agent
         self.losses_fn = accel.Compiled(IterationLosses(a), cfg.train.compile, dev)

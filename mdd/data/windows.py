@@ -32,6 +32,16 @@ class Normalizer:
     state_std: torch.Tensor
     value_min: float
     value_max: float
+    # per dim, the data's normalized range: what ``plan.clip`` keeps a plan's clean estimate inside
+    # (None for checkpoints written before it was recorded)
+    state_low: torch.Tensor | None = None
+    state_high: torch.Tensor | None = None
+    # ``planner.target=displacement``: token k > 0 of a plan is s_{t+o_k} - s_t standardized per
+    # token and dim by these (H, D) stats (and bounded by plan_low/high); None: tokens are states
+    plan_mean: torch.Tensor | None = None
+    plan_std: torch.Tensor | None = None
+    plan_low: torch.Tensor | None = None
+    plan_high: torch.Tensor | None = None
 
     def normalize(self, states: torch.Tensor) -> torch.Tensor:
         return (states - self.state_mean) / self.state_std
@@ -39,14 +49,58 @@ class Normalizer:
     def denormalize(self, states: torch.Tensor) -> torch.Tensor:
         return states * self.state_std + self.state_mean
 
+    def encode_plan(self, windows: torch.Tensor) -> torch.Tensor:
+        """Raw state windows (B, H, D) in the planner's coordinates: standardized states, or token 0's
+        standardized state followed by the standardized displacements from it."""
+        if self.plan_std is None:
+            return self.normalize(windows)
+        out = (windows - windows[:, :1] - self.plan_mean) / self.plan_std
+        out[:, 0] = self.normalize(windows[:, 0])
+        return out
+
+    def decode_plan(self, plans: torch.Tensor) -> torch.Tensor:
+        """The planner's coordinates (B, H, D) back to states."""
+        if self.plan_std is None:
+            return self.denormalize(plans)
+        first = self.denormalize(plans[:, 0])
+        h = plans.shape[1]  # a plan's first h tokens decode alone
+        out = first[:, None] + plans * self.plan_std[:h] + self.plan_mean[:h]
+        out[:, 0] = first
+        return out
+
+    def plan_bounds(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Per token and dim (or per dim), the data's range in the planner's coordinates (None: unknown)."""
+        if self.state_low is None:
+            return None
+        if self.plan_std is None:
+            return self.state_low, self.state_high
+        low, high = self.plan_low.clone(), self.plan_high.clone()
+        low[0], high[0] = self.state_low, self.state_high
+        return low, high
+
     def state_dict(self) -> dict:
-        return {"state_mean": self.state_mean, "state_std": self.state_std,
-                "value_min": self.value_min, "value_max": self.value_max}
+        out = {"state_mean": self.state_mean, "state_std": self.state_std,
+               "value_min": self.value_min, "value_max": self.value_max}
+        for key in _OPTIONAL:
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        return out
 
     @classmethod
     def from_state(cls, state: dict) -> "Normalizer":
+        optional = {k: state[k].float() for k in _OPTIONAL if k in state}
         return cls(state["state_mean"].float(), state["state_std"].float(),
-                   float(state["value_min"]), float(state["value_max"]))
+                   float(state["value_min"]), float(state["value_max"]), **optional)
+
+    def to(self, device) -> "Normalizer":
+        moved = {k: getattr(self, k).to(device) for k in ("state_mean", "state_std", *_OPTIONAL)
+                 if getattr(self, k) is not None}
+        return Normalizer(value_min=self.value_min, value_max=self.value_max, **moved)
+
+
+_OPTIONAL = ("state_low", "state_high", "plan_mean", "plan_std", "plan_low", "plan_high")
+PLAN_TARGETS = ("state", "displacement")
+STATS_WINDOWS = 100_000  # window starts the displacement statistics are estimated from (at most)
 
 
 @dataclass(frozen=True)
@@ -156,7 +210,7 @@ class WindowDataset:
     """Tensors and index arithmetic for sampling planner, critic and inverse dynamics batches."""
 
     def __init__(self, ds: Dataset, schedule: Schedule, spec: ValueSpec,
-                 rebase_dims: tuple[int, ...] = (), device: str = "cpu"):
+                 rebase_dims: tuple[int, ...] = (), device: str = "cpu", target: str = "state"):
         self.schedule = schedule
         self.spec = spec
         self.rebase_dims = tuple(rebase_dims)
@@ -194,7 +248,14 @@ class WindowDataset:
             policy_steps.append(np.arange(a, limit))
         self.policy_starts = t(np.concatenate(policy_steps), torch.long)
         self.policy_last = t(policy_last, torch.long)
-        self.normalizer = Normalizer(t(self.state_mean), t(self.state_std), self.value_min, self.value_max)
+        z = (obs - self.state_mean) / self.state_std
+        plan_stats = {}
+        if target == "displacement":
+            plan_stats = _displacement_stats(obs, valid, last, np.asarray(schedule.offsets))
+        elif target != "state":
+            raise DatasetError(f"unknown planner target {target!r}: use one of {', '.join(PLAN_TARGETS)}")
+        self.normalizer = Normalizer(t(self.state_mean), t(self.state_std), self.value_min, self.value_max,
+                                     t(z.min(0)), t(z.max(0)), **{k: t(v) for k, v in plan_stats.items()})
         self.mean, self.std = self.normalizer.state_mean, self.normalizer.state_std
 
     def __len__(self) -> int:
@@ -221,8 +282,8 @@ class WindowDataset:
         return self.valid_starts[pick]
 
     def planner_batch(self, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Normalized windows (B, H, D) and their normalized values (B,)."""
-        return self.normalize(self.windows(starts)), self.values[starts]
+        """Windows (B, H, D) in the planner's coordinates and their normalized values (B,)."""
+        return self.normalizer.encode_plan(self.windows(starts)), self.values[starts]
 
     def sample_policy_starts(self, batch: int, generator: torch.Generator) -> torch.Tensor:
         """Steps t for inverse dynamics pairs, from the policy segments (``ValueSpec.policy_data``)."""
@@ -234,6 +295,19 @@ class WindowDataset:
         nxt = torch.minimum(starts + self.schedule.first_jump, self.policy_last[starts])
         cond = inverse_dynamics_features(self.obs[starts], self.obs[nxt], self.mean, self.std, self.rebase_dims)
         return cond, self.actions[starts]
+
+
+def _displacement_stats(obs: np.ndarray, valid: np.ndarray, last: np.ndarray, offsets: np.ndarray) -> dict:
+    """Per token and dim: mean, std (floored like the states') and range of s_{t+o_k} - s_t over
+    window starts (at most STATS_WINDOWS of them, evenly spaced); token 0's rows are 0 and 1."""
+    pick = valid[np.linspace(0, len(valid) - 1, min(len(valid), STATS_WINDOWS)).astype(np.int64)]
+    idx = np.minimum(pick[:, None] + offsets[None, :], last[pick][:, None])
+    disp = obs[idx] - obs[pick][:, None]
+    mean = disp.mean(0)
+    std = np.maximum(disp.std(0), MIN_STATE_STD * 0.1)
+    z = (disp - mean) / std
+    mean[0], std[0] = 0.0, 1.0
+    return {"plan_mean": mean, "plan_std": std, "plan_low": z.min(0), "plan_high": z.max(0)}
 
 
 def inverse_dynamics_features(s_t: torch.Tensor, s_next: torch.Tensor, mean: torch.Tensor,

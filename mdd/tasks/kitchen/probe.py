@@ -61,7 +61,8 @@ def _run_windows(run_dir: Path, state: dict, planner, dataset: str | None = None
     if dataset is None:
         dataset = json.loads((run_dir / "run.json").read_text())["dataset"]
     data = loaders.load_dataset(dataset, task).with_state(task.state_dims(cfg.data.state))
-    windows = WindowDataset(data, Schedule.parse(state["schedule"]), task.value, task.rebase_dims)
+    windows = WindowDataset(data, Schedule.parse(state["schedule"]), task.value, task.rebase_dims,
+                            target=cfg.planner.target)
     # the run's own normalizer, not the held-out data's
     windows.mean, windows.std = planner.norm.state_mean, planner.norm.state_std
     return windows
