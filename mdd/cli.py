@@ -298,7 +298,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="trials run concurrently")
     parser.add_argument("--seeds", type=int, default=1, help="training seeds per trial")
     parser.add_argument("--profile", default=None, choices=_profiles(), help="training profile (default: the search space's)")
-    parser.add_argument("--space", type=Path, default=None, help="search-space YAML (default: the packaged mdd/sweep/spaces/<domain>.yaml)")
+    parser.add_argument("--space", type=Path, default=None, help="search-space YAML (default: sweeps/<domain>.yaml, shipped with the package)")
     parser.add_argument("--out", type=Path, default=None, help="sweep directory (default: runs/sweeps/<domain>)")
     parser.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else local Ray)")

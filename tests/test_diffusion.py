@@ -170,3 +170,39 @@ def test_the_inverse_dynamics_kind_is_a_config_choice():
     assert isinstance(Agent(resolve("smoke"), Schedule.parse("4x3"), 5, 2).action_process, DDPM)
     with pytest.raises(ConfigError, match="invdyn.kind='flow': use one of diffusion, regression"):
         resolve("smoke", overrides={"invdyn.kind": "flow"})
+
+
+def test_clipped_sampling_keeps_each_clean_estimate_inside_the_bounds():
+    """A denoiser that under-predicts the noise (here: none at all) sends DDIM's few-step sample to
+    x_T / alpha(1), 150x the noise; with bounds every step's clean estimate stays inside them."""
+    class Silent(torch.nn.Module):
+        def forward(self, x, t):
+            return torch.zeros_like(x)
+
+    sde = VPSDE()
+    first = torch.zeros(64, 3)
+    free = sde.sample(Silent(), first, 5, 10, generator=torch.Generator().manual_seed(0))
+    assert free[:, 1:].abs().max() > 50
+    low, high = torch.tensor([-1.0, -2.0, 0.0]), torch.tensor([1.0, 0.5, 3.0])
+    for solver in ("ddim", "dpm++2m"):
+        x = sde.sample(Silent(), first, 5, 10, generator=torch.Generator().manual_seed(0), solver=solver,
+                       bounds=(low, high))
+        assert (x[:, 1:] >= low - 1e-5).all() and (x[:, 1:] <= high + 1e-5).all()
+    per_token = (low.expand(5, 3).clone(), high.expand(5, 3).clone())  # (H, D) bounds broadcast too
+    per_token[1][2] = 0.1
+    x = sde.sample(Silent(), first, 5, 10, generator=torch.Generator().manual_seed(0), bounds=per_token)
+    assert (x[:, 2] <= 0.1 + 1e-5).all() and (x[:, 3] <= high + 1e-5).all()
+
+
+def test_clipping_leaves_a_sample_already_inside_the_bounds_unchanged():
+    sde, target = VPSDE(), 0.5 * torch.randn(1, 6, 2).clamp(-1.5, 1.5)
+
+    class Oracle(torch.nn.Module):
+        def forward(self, x, t):
+            alpha, sigma = sde.alpha_sigma(t)
+            return (x - alpha[:, None, None] * target) / sigma[:, None, None]
+
+    wide = (torch.full((2,), -10.0), torch.full((2,), 10.0))
+    a = sde.sample(Oracle(), target[:, 0], 6, 8, generator=torch.Generator().manual_seed(3))
+    b = sde.sample(Oracle(), target[:, 0], 6, 8, generator=torch.Generator().manual_seed(3), bounds=wide)
+    torch.testing.assert_close(a, b)

@@ -19,7 +19,7 @@ def test_a_non_editable_install_ships_its_search_spaces_and_runs_a_sweep(tmp_pat
                    check=True, capture_output=True)
     (wheel,) = wheels.glob("mdd-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    assert {f"mdd/sweep/spaces/{d}.yaml" for d in ("maze2d", "antmaze", "kitchen")} <= set(names)
+    assert {f"mdd/sweeps/{d}.yaml" for d in ("maze2d", "antmaze", "kitchen")} <= set(names)
     target = tmp_path / "site"  # mdd from the wheel alone; its dependencies from this environment
     env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],

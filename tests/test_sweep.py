@@ -256,7 +256,7 @@ def test_rungs_flag_is_checked(capsys, tmp_path):
     err = one_line_error(capsys, sweep_main(["maze2d", "--rungs", "0", "--out", str(tmp_path / "s")]))
     assert "--rungs 0 must be >= 1" in err and not (tmp_path / "s").exists()
     space = tmp_path / "space.yaml"  # the same bound on a search space's own fidelity
-    space.write_text((Path(__file__).parents[1] / "mdd/sweep/spaces/maze2d.yaml").read_text().replace("rungs: 3", "rungs: 0"))
+    space.write_text((Path(__file__).parents[1] / "sweeps/maze2d.yaml").read_text().replace("rungs: 3", "rungs: 0"))
     err = one_line_error(capsys, sweep_main(["maze2d", "--space", str(space), "--out", str(tmp_path / "s")]))
     assert "fidelity.rungs" in err and not (tmp_path / "s").exists()
 

@@ -162,3 +162,32 @@ def test_inverse_dynamics_trains_on_dvs_policy_data_not_only_the_planners_paths(
     w = WindowDataset(ant, Schedule.parse("1,1"), spec)
     assert w.policy_starts.tolist() == [0, 1, 2, 3, 6, 7, 8, 9]
     assert w.valid_starts.tolist() == [0, 1, 2, 3]  # the planner sees goal-reaching paths; step 4 dwells
+
+
+def test_displacement_plans_round_trip_and_are_standardized_per_token():
+    """planner.target=displacement: token 0 is the standardized state, token k the move from it,
+    standardized per token and dim over the data's windows; decoding gives the states back."""
+    rng = np.random.default_rng(0)
+    n = 400
+    walk = np.cumsum(rng.normal(size=(n, 3)) * [1.0, 0.1, 0.0], axis=0).astype(np.float32)  # dim 2 never moves
+    timeouts = np.zeros(n, bool)
+    timeouts[[199, 399]] = True
+    ds = make_dataset(n, obs_dim=3, timeouts=timeouts)
+    ds.observations[:] = walk
+    w = WindowDataset(ds, Schedule.parse("2x4"), ValueSpec(mode="episode"), target="displacement")
+    starts = w.valid_starts
+    plans, _ = w.planner_batch(starts)
+    windows = w.windows(starts)
+    torch.testing.assert_close(plans[:, 0], w.normalize(windows[:, 0]))
+    torch.testing.assert_close(w.normalizer.decode_plan(plans), windows, atol=1e-4, rtol=1e-4)
+    moving = plans[:, 1:, :2]
+    assert moving.mean(0).abs().max() < 0.05 and (moving.std(0) - 1).abs().max() < 0.05
+    assert plans[:, 1:, 2].abs().max() < 1e-3  # a dim that never moves stays at 0, not blown up
+    low, high = w.normalizer.plan_bounds()
+    assert low.shape == high.shape == (5, 3)
+    assert torch.equal(low[0], w.normalizer.state_low) and (plans >= low - 1e-5).all() and (plans <= high + 1e-5).all()
+    # the state target keeps DV's coordinates
+    same = WindowDataset(ds, Schedule.parse("2x4"), ValueSpec(mode="episode"))
+    torch.testing.assert_close(same.planner_batch(starts)[0], same.normalize(windows))
+    with pytest.raises(DatasetError, match="unknown planner target"):
+        WindowDataset(ds, Schedule.parse("2x4"), ValueSpec(mode="episode"), target="delta")

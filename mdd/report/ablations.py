@@ -45,7 +45,7 @@ class Request:
     def wanted(self, run: PlannedRun) -> tuple[str, int, str, int, str | None]:
         from mdd import accel
         from mdd import device as devices
-        from mdd.report.tables import variant_of
+        from mdd.report.variants import variant_of
 
         cfg = self.config(run)
         steps = cfg.bc.steps if run.method == "bc" else cfg.train.steps

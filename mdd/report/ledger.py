@@ -52,7 +52,7 @@ def _record(*, run_id: str, task: str, method: str, schedule: str, profile: str,
             normalized: list[float], eval_seed: int, train_seconds: float | None, eval_seconds: float | None,
             machine: str, recipe: int | None, eval_recipe: int | None, precision: str = "",
             eval_precision: str = "", commits: list[str] | None = None, sweep_trial: int | None = None) -> dict[str, Any]:
-    from mdd.report.tables import variant_of
+    from mdd.report.variants import variant_of
     from mdd.tasks import get_task
 
     cfg = Config.from_dict(config)

@@ -22,6 +22,7 @@ from pathlib import Path
 from mdd import provenance
 from mdd.errors import MddError
 from mdd.schedule import Schedule
+from mdd.report.variants import variant_of
 from mdd.tasks import domain_tasks, get_task
 
 CITATION = ("Mixed-Density Diffuser: Efficient Planning with Non-Uniform Temporal Resolution "
@@ -215,14 +216,6 @@ def precision_of(rec: dict) -> str:
     return train if evaluated in ("", train) else f"{train}, evaluated in {evaluated}"
 
 
-# What a variant ignores: how a run was executed and logged, its length (a group's own key),
-# and the sections the other method does not use.
-_NOT_VARIANT = {"train.seed", "train.threads", "train.device", "train.gpus", "train.log_every",
-                "train.checkpoint_every", "train.steps", "train.compile", "plan.compile", "plan.autotune",
-                "plan.num_envs", "eval.episodes", "eval.rung_episodes", "bc.steps"}
-_METHOD_SECTIONS = {"mdd": {"data", "planner", "critic", "invdyn", "train", "plan"}, "bc": {"data", "bc", "train"}}
-
-
 def variant(rec: dict) -> str:
     """The record's settings that differ from its profile's, as ``key=value`` joined by spaces;
     "" for a run of the profile as it stood. Runs of different variants never share a table row
@@ -232,22 +225,6 @@ def variant(rec: dict) -> str:
     if "variant" in rec:
         return rec["variant"]
     return variant_of(rec.get("config"), rec.get("profile", ""), rec.get("task", ""), rec.get("method", "mdd"))
-
-
-def variant_of(config: dict | None, profile: str, task: str, method: str) -> str:
-    """``config``'s settings that differ from ``profile``'s as it is now (with the task's adjustments)."""
-    from mdd.config import PROFILES, resolve
-
-    if not config or profile not in PROFILES:
-        return ""
-    try:
-        base = resolve(profile, get_task(task).overrides_for(profile)).to_dict()
-    except MddError:
-        return ""
-    sections = _METHOD_SECTIONS.get(method, set(base))
-    diffs = [f"{s}.{k}={v}" for s, sec in sorted(config.items()) if s in sections for k, v in sorted(sec.items())
-             if f"{s}.{k}" not in _NOT_VARIANT and base.get(s, {}).get(k, v) != v]
-    return " ".join(diffs)
 
 
 def measurements(records: list[dict], finished_only: bool = True) -> list[Measurement]:

@@ -1,4 +1,4 @@
-"""Search spaces over piecewise-constant jump schedules, read from mdd/sweep/spaces/<domain>.yaml.
+"""Search spaces over piecewise-constant jump schedules, read from sweeps/<domain>.yaml (mdd.sweeps).
 
 A candidate is 1..S contiguous segments; segment i has a jump k_i drawn from [jump.low,
 jump.high] and a weight w_i in (0, 1]. The weights become integer segment lengths (each >= 1)
@@ -18,7 +18,11 @@ import yaml
 from mdd.errors import ConfigError
 from mdd.schedule import Schedule
 
-SWEEPS_DIR = Path(__file__).resolve().parent / "spaces"  # package data: there in a wheel too
+def default_space_path(domain: str) -> Path:
+    """The packaged ``sweeps/<domain>.yaml`` (the checkout's sweeps/ folder, or its copy in a wheel)."""
+    from importlib.resources import files
+
+    return Path(str(files("mdd.sweeps") / f"{domain}.yaml"))
 WEIGHT_LOW = 0.05
 # wilcoxon: a trial stops when its rung episodes are, pair by pair with the best trial's (the same
 # episode seeds), worse by a signed-rank test; median and hyperband compare the rungs' means,
@@ -199,4 +203,4 @@ def load_space(path: str | Path) -> SearchSpace:
 
 
 def space_for(domain: str, path: str | Path | None = None) -> SearchSpace:
-    return load_space(path or SWEEPS_DIR / f"{domain}.yaml")
+    return load_space(path or default_space_path(domain))
