@@ -19,8 +19,8 @@ NAME = "checkpoint.pt"
 def save(state: dict[str, Any], path: str | os.PathLike) -> Path:
     """Write through a temporary file of this writer's own beside ``path`` (mdd.atomic)."""
     path = Path(path)
-    with atomic.replacing(path) as tmp:
-        torch.save({"format": FORMAT, "version": VERSION, **state}, tmp)
+    with atomic.replacing(path) as tmp, open(tmp, "wb") as f:
+        torch.save({"format": FORMAT, "version": VERSION, **state}, f)
     return path
 
 

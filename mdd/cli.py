@@ -328,7 +328,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
 
     def body(args: argparse.Namespace) -> int:
         from mdd.config import parse_set_args, resolve
-        from mdd.sweep.results import failed_trials, format_table, ranked
+        from mdd.sweep.results import failed_trials, format_table, ranked, verdict
         from mdd.sweep.runner import SweepOptions, run_sweep
         from mdd.sweep.space import space_for
         from mdd.tasks import domain_tasks
@@ -378,11 +378,19 @@ def sweep_main(argv: list[str] | None = None) -> int:
               f"{3600 * trained / max(wall, 1e-9):.1f} trials per hour) -> {out}")
         rows = ranked(study)
         print(format_table(rows))
+        told = verdict(rows)
+        if told:
+            print(told)
         failures = failed_trials(study)
         if failures:
             print(f"{len(failures)} trial(s) failed:")
             for number, schedule, error in failures:
                 print(f"  trial {number:>3} {schedule:<24} {error[:160]}")
+        if opts.track:
+            from mdd import tracking
+
+            command, page = tracking.dashboard("mdd-sweep")
+            print(f"dashboard: {command}, then open {page}" if command else f"dashboard: {page}")
         if not rows:
             print(f"mdd-sweep: no trial finished ({len(failures)} failed)", file=sys.stderr)
             return 1

@@ -17,6 +17,7 @@ from typing import Any, Iterator
 from mdd.paths import default_tracking_uri
 
 PARENT_TAG = "mlflow.parentRunId"
+EXPERIMENT_KIND = "mlflow.experimentKind"
 
 
 def client(uri: str | None = None):
@@ -98,10 +99,28 @@ def experiment_id(name: str) -> str:
     if exp is not None:
         return exp.experiment_id
     try:
-        return _retrying(c.create_experiment, name, artifact_location=_artifact_location(c.tracking_uri, name))
+        # tagged as model training, not GenAI (the UI's mode is a per-browser setting that MLflow 3.18 does
+        # not take from the tag, so dashboard_url asks for it too; later UIs may read the tag)
+        return _retrying(c.create_experiment, name, artifact_location=_artifact_location(c.tracking_uri, name),
+                         tags={EXPERIMENT_KIND: "custom_model_development"})
     except Exception:  # another worker created it first
         return _retrying(c.get_experiment_by_name, name).experiment_id
 
+
+def dashboard(experiment: str, uri: str | None = None) -> tuple[str | None, str]:
+    """How to open an experiment in MLflow's UI: the command that serves the store (None for a
+    tracking server, which is its own dashboard) and the page of its runs, in model-training mode."""
+    uri = uri or default_tracking_uri()
+    c = client(uri)
+    exp = _retrying(c.get_experiment_by_name, experiment)
+    if exp is not None and EXPERIMENT_KIND not in exp.tags:
+        _retrying(c.set_experiment_tag, exp.experiment_id, EXPERIMENT_KIND, "custom_model_development")
+    page = f"#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning" if exp else "#/experiments"
+    if uri.startswith(("http://", "https://")):
+        from mdd.redact import redact
+
+        return None, f"{redact(uri).rstrip('/')}/{page}"
+    return f"mlflow ui --backend-store-uri {uri} --port 5000", f"http://127.0.0.1:5000/{page}"
 
 class Tracker:
     """Logs to one MLflow run; a no-op when tracking is off (run_id None)."""

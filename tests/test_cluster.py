@@ -241,10 +241,16 @@ class _FakeWorker:
     def __init__(self, ray, name):
         self.ray, self.name = ray, name
         self.run = self
+        self.ping = _FakePing()
 
     def remote(self, spec, reporter):
         self.ray.calls.append((spec.number, self.name))
         return _Ref((spec, self))
+
+
+class _FakePing:
+    def remote(self):
+        return _Ref(("ping",))
 
 
 class _Ref:
@@ -258,6 +264,7 @@ def _executor(lose: int, lines: list):
     ex.idle, ex.refs, ex.waiting = [_FakeWorker(ex.ray, "worker-a")], {}, []
     ex.prewarms, ex.barrier, ex.started = [], [], set()
     ex.mail = _Ref(None)  # the report mailbox: nothing to collect
+    ex.pings, ex.slots, ex.unfit, ex.spawn, ex.pending_timeout = {}, 1, set(), None, 900.0
     return ex
 
 

@@ -85,9 +85,9 @@ def test_a_resume_while_the_first_driver_lives_is_one_line_and_touches_no_trial(
     study.set_user_attr(leases.KEY, {"holder": f"{socket.gethostname()} pid {os.getpid()}", "host": socket.gethostname(),
                                      "pid": os.getpid(), "token": "first", "expires": time.time() + 60})
     capsys.readouterr()
-    line = one_line_error(capsys, sweep_main, ["maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze",
-                                               "--no-mlflow", "--no-ray", "--trials", "2", "--rungs", "1",
-                                               "--out", str(out), "--resume"])
+    line = one_line_error(capsys, sweep_main(["maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze",
+                                              "--no-mlflow", "--no-ray", "--trials", "2", "--rungs", "1",
+                                              "--out", str(out), "--resume"]))
     assert f"being driven by {socket.gethostname()} pid {os.getpid()}" in line
     study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
     assert study.trials[running.number].state == optuna.trial.TrialState.RUNNING

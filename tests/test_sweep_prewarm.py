@@ -128,16 +128,17 @@ def test_every_workers_first_trial_waits_for_the_training_prewarm_and_no_later_c
             self.worker, self.name = worker, name
 
         def remote(self, *args):
-            calls.append((self.worker, self.name, args[2:] if self.name == "run" else args[0].part))
+            if self.name != "ping":  # the executor's placement check
+                calls.append((self.worker, self.name, args[2:] if self.name == "run" else args[0].part))
             return f"{self.worker}.{self.name}"
 
     class Worker:
         def __init__(self, name):
-            self.prewarm, self.run = Method(name, "prewarm"), Method(name, "run")
+            self.prewarm, self.run, self.ping = Method(name, "prewarm"), Method(name, "run"), Method(name, "ping")
 
     ex = object.__new__(workers.RayExecutor)  # its Ray calls faked, as in test_cluster
     ex.idle, ex.refs, ex.waiting, ex.reporter = [Worker("a"), Worker("b")], {}, [], "reporter"
-    ex.started = set()
+    ex.started, ex.pings = set(), {}
     spec = _spec()
     ex.prewarm([prewarm.Prewarm(part=part, **spec) for part in prewarm.PARTS])
     assert calls == [("a", "prewarm", "train"), ("b", "prewarm", "evaluate")]

@@ -1,60 +1,11 @@
-"""Figures (matplotlib, written headless)."""
+"""The report's figures (matplotlib, written headless): scores, sweeps, learning curves; the
+schedule diagram, which a sweep's trials draw too, lives in mdd.plots."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from mdd.schedule import Schedule  # noqa: E402
-
-
-def schedule_diagram(schedules: dict[str, Schedule | str], path: str | Path, title: str | None = None) -> list[Path]:
-    """Where along the horizon each schedule's planned states fall, and its jump K_i per position.
-
-    Writes PNG and PDF next to each other; returns both paths.
-    """
-    items = {label: Schedule.parse(s) for label, s in schedules.items()}
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 1.2 + 0.9 * len(items) + 2.2), height_ratios=[len(items), 3])
-    for row, (label, s) in enumerate(items.items()):
-        top.scatter(s.offsets, [row] * s.horizon, s=14, marker="|" if s.horizon > 60 else "o")
-        bottom.step(range(1, s.horizon), s.jumps, where="mid", label=f"{label}: {s} (span {s.span})")
-    top.set_yticks(range(len(items)), list(items))
-    top.invert_yaxis()
-    top.set_xlabel("environment steps ahead of the current state")
-    top.grid(axis="x", alpha=0.3)
-    bottom.set_xlabel("jump index i")
-    bottom.set_ylabel("K_i")
-    bottom.legend(fontsize=8, loc="best")
-    bottom.grid(alpha=0.3)
-    if title:
-        top.set_title(title)
-    fig.tight_layout()
-    path = Path(path).with_suffix("")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    out = [path.with_suffix(".png"), path.with_suffix(".pdf")]
-    for p in out:
-        fig.savefig(p, dpi=130, metadata=_metadata(p))
-    plt.close(fig)
-    return out
-
-
-def _save(fig, path: str | Path) -> list[Path]:
-    path = Path(path).with_suffix("")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    out = [path.with_suffix(".png"), path.with_suffix(".pdf")]
-    for p in out:
-        fig.savefig(p, dpi=130, bbox_inches="tight", metadata=_metadata(p))
-    plt.close(fig)
-    return out
-
-
-def _metadata(path: Path) -> dict:
-    """No creation date in a PDF, so rebuilding the reports from the same ledger changes no file."""
-    return {"CreationDate": None} if path.suffix == ".pdf" else {}
+from mdd.plots import plt, save, schedule_diagram  # noqa: F401 (schedule_diagram: the report's too)
 
 
 def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path, title: str,
@@ -93,7 +44,7 @@ def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path,
     fig.supxlabel("normalized score")
     fig.suptitle(f"{title}\n95% stratified-bootstrap CIs ({reps} resamples)")
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def sweep_figures(study, path_prefix: str | Path) -> list[Path]:
@@ -106,11 +57,11 @@ def sweep_figures(study, path_prefix: str | Path) -> list[Path]:
     if not done:
         return out
     ax = ovm.plot_optimization_history(study)
-    out += _save(ax.figure, f"{path_prefix}-history")
+    out += save(ax.figure, f"{path_prefix}-history")
     if len(done) >= 2 and len({tuple(sorted(t.params.items())) for t in done}) >= 2:
         try:
             ax = ovm.plot_param_importances(study)
-            out += _save(ax.figure, f"{path_prefix}-importances")
+            out += save(ax.figure, f"{path_prefix}-importances")
         except (RuntimeError, ValueError):  # e.g. every parameter constant across the trials
             plt.close("all")
     return out
@@ -136,4 +87,4 @@ def learning_figure(curve, path: str | Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)

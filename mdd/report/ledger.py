@@ -36,7 +36,8 @@ _UNHASHED = {("train", "seed"), ("train", "threads"), ("train", "device"), ("tra
 # Keys added to the config after records existed, with the value that computes what the records
 # without them computed: left out of the hash at that value, so an old record and a new one of the
 # same setting hash alike. A key added later must be listed here (or in _UNHASHED); a test checks.
-NEUTRAL = {("invdyn", "batch_size"): 0, ("invdyn", "updates_per_step"): 1}
+NEUTRAL = {("invdyn", "batch_size"): 0, ("invdyn", "updates_per_step"): 1, ("invdyn", "kind"): "diffusion",
+           ("planner", "target"): "state", ("plan", "clip"): False}
 
 
 def config_hash(config: dict[str, dict[str, Any]]) -> str:

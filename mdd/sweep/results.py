@@ -131,3 +131,26 @@ def format_table(rows: list[dict]) -> str:
                      f"{r['reference']}")
     lines.append("score: mean normalized score ± s.e. over episodes; interval: 95% stratified bootstrap (rliable)")
     return "\n".join(lines)
+
+
+FLOOR = 5.0  # normalized score (random 0, expert 100) at or below which a reference has learned nothing
+
+
+def verdict(rows: list[dict]) -> str | None:
+    """One plain line when the ranking carries no information (and what to raise), else None:
+    DV's reference at the floor, or no schedule whose 95% interval lies apart from DV's."""
+    dv = next((r for r in rows if r.get("reference") == "DV"), None)
+    if dv is None:
+        return None
+    if dv["score"] <= FLOOR:
+        return (f"this ranking carries no information: DV's reference scores {dv['score']:.1f}, at the floor, so "
+                "nothing learned at this budget; raise the training budget (--profile, --set train.steps=N) first")
+    others = [r for r in rows if r is not dv and r.get("ci")]
+    if not dv.get("ci") or not others:
+        return None
+    low, high = dv["ci"]
+    if not any(r["ci"][0] > high or r["ci"][1] < low for r in others):
+        return ("this ranking carries no information: no schedule's 95% interval separates from DV's "
+                f"[{low:.1f}, {high:.1f}]; raise --episodes or --seeds (or the training budget) before reading an "
+                "order into it")
+    return None

@@ -36,7 +36,7 @@ from mdd.schedule import Schedule
 from mdd.sweep import prewarm
 from mdd.sweep.lease import Lease
 from mdd.sweep.space import ConstraintViolation, SearchSpace
-from mdd.sweep.results import Heartbeat, counted_trials, expected_remaining, ranked
+from mdd.sweep.results import Heartbeat, counted_trials, expected_remaining, format_table, ranked, verdict
 from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
 from mdd.sweep.workers import (PENDING_TIMEOUT, RayCluster, RayExecutor, WorkerLost, start_workers,
                                 trial_device)
@@ -392,7 +392,7 @@ def _run_leased(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, 
             raise
         finally:
             executor.shutdown()
-        _summary_metrics(study, parent)
+        _summary_metrics(study, parent, opts.domain)
     return study
 
 
@@ -525,13 +525,39 @@ def _echo_best(study, echo) -> None:
         echo(f"    best so far: {best.user_attrs['schedule']} {best.value:.1f} (trial {best.number})")
 
 
-def _summary_metrics(study, parent) -> None:
+def _summary_metrics(study, parent, domain: str) -> None:
+    """The ranking on the sweep's own MLflow run, where the dashboard shows it: the best schedule, its
+    score and interval, DV's, the trial counts, the verdict; the table and the schedules' figure."""
     rows = ranked(study)
-    if rows:
-        parent.metrics({"best/score": rows[0]["score"], "best/se": rows[0]["se"],
-                        "trials/complete": len(rows),
-                        "trials/pruned": sum(t.state == optuna.trial.TrialState.PRUNED and "constraint" not in t.user_attrs
-                                             for t in study.get_trials(deepcopy=False)),
-                        "trials/failed": sum(t.state == optuna.trial.TrialState.FAIL and "interrupted" not in t.user_attrs
-                                             for t in study.get_trials(deepcopy=False))})
-        parent.tags({"mdd.best_schedule": rows[0]["schedule"]})
+    if not rows or not parent.run_id:
+        return
+    trials = study.get_trials(deepcopy=False)
+    best, dv = rows[0], next((r for r in rows if r["reference"] == "DV"), None)
+    metrics = {"best/score": best["score"], "best/se": best["se"], "trials/complete": len(rows),
+               "trials/pruned": sum(t.state == optuna.trial.TrialState.PRUNED and "constraint" not in t.user_attrs
+                                    for t in trials),
+               "trials/failed": sum(t.state == optuna.trial.TrialState.FAIL and "interrupted" not in t.user_attrs
+                                    for t in trials)}
+    for name, row in (("best", best), ("dv", dv)):
+        if row is not None:
+            metrics[f"{name}/score"], metrics[f"{name}/se"] = row["score"], row["se"]
+            if row.get("ci"):
+                metrics[f"{name}/ci_low"], metrics[f"{name}/ci_high"] = row["ci"]
+    parent.metrics(metrics)
+    told = verdict(rows)
+    name = f"sweep {domain}: best {best['schedule']} {best['score']:.1f}" + (f" (DV {dv['score']:.1f})" if dv else "")
+    parent.tags({"mdd.best_schedule": best["schedule"], "mdd.verdict": told or "a schedule separates from DV",
+                 "mlflow.runName": name})
+    import tempfile
+
+    from mdd.plots import schedule_diagram
+
+    with tempfile.TemporaryDirectory() as tmp:
+        table = Path(tmp) / "ranking.txt"
+        table.write_text(format_table(rows) + (f"\n{told}\n" if told else "\n"))
+        parent.artifact(str(table))
+        shown = {f"{r['rank']}. {r['reference'] or 'trial ' + str(r['trial'])}": r["schedule"] for r in rows[:5]}
+        if dv is not None and dv["rank"] > 5:
+            shown[f"{dv['rank']}. DV"] = dv["schedule"]
+        for fig in schedule_diagram(shown, Path(tmp) / "ranking-schedules", title="the sweep's best schedules"):
+            parent.artifact(str(fig))

@@ -28,7 +28,7 @@ from mdd.config import resolve
 from mdd.data.defaults import DatasetRef
 from mdd.errors import MddError
 from mdd.evaluate import evaluate
-from mdd.report.figures import schedule_diagram
+from mdd.plots import schedule_diagram
 from mdd.schedule import Schedule
 from mdd.tasks import get_task
 from mdd.train import train
@@ -285,7 +285,9 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
                 atomic.write_json(work / RUNGS_FILE, rungs)
             if prune:
                 seconds = time.perf_counter() - start
-                trial_run.tags({"mdd.state": "pruned"})
+                # the dashboard's runs table shows names: the outcome goes into it
+                trial_run.tags({"mdd.state": "pruned",
+                                "mlflow.runName": f"trial {spec.number} {schedule}: pruned at rung {rung + 1} ({value:.1f})"})
                 trial_run.metrics({"time/seconds": seconds})
                 return TrialResult(spec.number, str(schedule), True, value, se, scores, rung, seconds, trial_run.run_id)
         value, se, scores = _summaries(evaluate_all(spec.episodes))
@@ -295,7 +297,7 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
             metrics[f"score/{name}"] = s["mean"]
             metrics[f"score_se/{name}"] = s["se"]
         trial_run.metrics(metrics, step=total)
-        trial_run.tags({"mdd.state": "complete"})
+        trial_run.tags({"mdd.state": "complete", "mlflow.runName": f"trial {spec.number} {schedule}: {value:.1f} ± {se:.1f}"})
         attempt.log(f"complete: {value:.2f} ± {se:.2f} ({seconds:.0f} s)")
         return TrialResult(spec.number, str(schedule), False, value, se, scores, len(stops) - 1, seconds,
                            trial_run.run_id)

@@ -259,7 +259,7 @@ class RayExecutor:
             ping, since = self.pings.get(id(handle), (None, 0.0))
             if ping is None:
                 continue
-            ready, _ = self.ray.wait([ping], timeout=0)
+            ready, _ = self.ray.wait([ping], num_returns=1, timeout=0)
             if ready:
                 self.pings[id(handle)] = (None, 0.0)
                 continue
