@@ -99,7 +99,9 @@ def load_policy(run_dir: str | os.PathLike, seed: int = 0, overrides: dict | Non
 
 def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int = 0, num_envs: int | None = None,
              overrides: dict | None = None, progress: bool = True, track: bool = True,
-             device: str | None = None) -> EvalResult:
+             device: str | None = None, once: bool = False) -> EvalResult:
+    """Evaluate the run in ``run_dir`` and log the result to its MLflow run; with ``once``, not when
+    that run already holds an evaluation at this step (a sweep trial retried after it logged one)."""
     planner, state, cfg = load_policy(run_dir, seed, overrides, device)
     task = get_task(state["task"])
     episodes = episodes or cfg.eval.episodes
@@ -126,6 +128,8 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
     step_path = path.with_name(f"eval-step{result.step}.json")
     shutil.copyfile(path, step_path)
     run_id = state.get("mlflow_run_id")
+    if track and run_id and once and tracking.Tracker(run_id).last_step("eval/normalized_mean") >= result.step:
+        track = False
     if track and run_id:
         tracking.log_to_run(run_id, {"eval/normalized_mean": result.normalized_mean,
                                      "eval/normalized_se": result.normalized_se,

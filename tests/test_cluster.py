@@ -404,3 +404,72 @@ def test_a_trial_on_a_node_without_the_sweeps_root_fails_before_writing_anything
     with pytest.raises(NodeUnfit, match="has no run 0123456789abcdef"):
         run_trial(spec)
     assert sorted(p.name for p in root.iterdir()) == [".sweep"]
+
+
+@pytest.mark.slow
+def test_a_retry_skips_the_rungs_an_earlier_attempt_evaluated_and_reported(tmp_path, umaze_dataset_path):
+    """Rung 1 evaluated and answered, then the worker dies at rung 2's report: the retry evaluates and
+    reports rung 2 only, and rung 1's score is logged once."""
+    from mdd import tracking
+
+    task = get_task("maze2d-umaze")
+    ref = DatasetRef.of(task, storage.load(umaze_dataset_path), str(umaze_dataset_path))
+    spec = TrialSpec(number=8, schedule="15x31", tasks=[task.name], datasets={task.name: ref}, profile="smoke",
+                     overrides={"train.steps": 30, "train.checkpoint_every": 10}, rungs=3, rung_episodes=1,
+                     episodes=1, work_dir=str(tmp_path / "trial"), experiment="test-rungs")
+    reports = []
+
+    class DiesAtRung2:
+        def report(self, number, value, step):
+            reports.append(step)
+            if step == 1:
+                raise SystemExit("worker killed")
+            return False
+
+    with pytest.raises(SystemExit):
+        run_trial(spec, DiesAtRung2())
+
+    class Counts:
+        def report(self, number, value, step):
+            reports.append(step)
+            return False
+
+    run_trial(spec, Counts())
+    assert reports == [0, 1, 1]  # rung 1 (step 0) reported once, rung 2 again after the kill
+    log = (tmp_path / "trial" / ATTEMPTS_FILE).read_text()
+    assert log.count("rung 1 at step 10") == 2 and "rung 1 at step 10: " in log
+    assert log.count("recorded by an earlier attempt") == 1
+    c = tracking.client()
+    (trial_run,) = [r for r in c.search_runs([c.get_experiment_by_name("test-rungs").experiment_id])
+                    if r.data.tags.get("mdd.kind") == "trial"]
+    steps = [m.step for m in c.get_metric_history(trial_run.info.run_id, "rung/score")]
+    assert sorted(steps) == [10, 20]
+    (train_run,) = [r for r in c.search_runs([c.get_experiment_by_name("test-rungs").experiment_id])
+                    if r.data.tags.get("mdd.task")]
+    for key in ("eval/normalized_mean", "loss/planner"):
+        steps = [m.step for m in c.get_metric_history(train_run.info.run_id, key)]
+        assert len(steps) == len(set(steps)), (key, sorted(steps))  # no step logged twice
+
+
+def test_a_resumed_run_does_not_log_again_the_steps_the_dead_attempt_logged_past_its_checkpoint(
+        tmp_path, umaze_dataset_path):
+    from mdd import tracking
+    from mdd.config import resolve
+    from mdd.schedule import Schedule
+    from mdd.train import train
+
+    task = get_task("maze2d-umaze")
+    ds = storage.load(umaze_dataset_path)
+    cfg = resolve("smoke", overrides={"train.steps": 20, "train.checkpoint_every": 10, "train.log_every": 2})
+    run_dir = tmp_path / "run"
+    first = train(task, Schedule.parse("15x31"), cfg, ds, run_dir, progress=False, stop_after=10,
+                  experiment="test-relog")
+    # the attempt that died went on past its checkpoint at 10 and logged steps 12 and 14 before dying
+    tracking.log_to_run(first.mlflow_run_id, {"lr": 1e-4, "loss/planner": 1.0}, step=12)
+    tracking.log_to_run(first.mlflow_run_id, {"lr": 1e-4, "loss/planner": 1.0}, step=14)
+    again = train(task, Schedule.parse("15x31"), cfg, ds, run_dir, resume=True, progress=False, experiment="test-relog")
+    assert again.mlflow_run_id == first.mlflow_run_id and again.step == 20
+    c = tracking.client()
+    for key in ("lr", "loss/planner"):
+        steps = [m.step for m in c.get_metric_history(first.mlflow_run_id, key)]
+        assert sorted(steps) == list(range(2, 21, 2)), (key, sorted(steps))  # every step once

@@ -236,7 +236,7 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
         for t in tasks:
             for seed in spec.seeds:
                 res = evaluate(work / t.name / f"seed{seed}", episodes, seed=1000 + seed, progress=False,
-                               track=spec.track, device=spec.overrides.get("train.device"))
+                               track=spec.track, device=spec.overrides.get("train.device"), once=True)
                 per_task[t.name].extend(res.normalized)
         return per_task
 
@@ -277,7 +277,8 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
                 per_task = evaluate_all(spec.rung_episodes)
                 value, se, scores = _summaries(per_task)
                 attempt.log(f"rung {rung + 1} at step {stop}: {value:.2f}")
-                trial_run.metrics({"rung/score": value}, step=stop)
+                if trial_run.last_step("rung/score") < stop:  # an attempt that died at the report logged it
+                    trial_run.metrics({"rung/score": value}, step=stop)
                 prune = reporter is not None and bool(
                     reporter.report_values(spec.number, episode_steps(rung, per_task)) if spec.paired
                     else reporter.report(spec.number, value, rung))
