@@ -8,6 +8,9 @@
    (the policy ``evaluate`` loads) is asserted to be on that CUDA device.
    Then three compiled planners in one process, as a sweep worker evaluates: each values its
    candidates as the eager network does, and the first plan's time of each says whether it recompiled.
+   Then: precision auto takes bf16 only where the GPU computes it natively; a trial interrupted on
+   the CPU and resumed with --device cuda trains on CUDA; three compiled trials in one worker,
+   released between (accel.release_after_trial), hold no more memory after the third than the first.
 2. ``bench_core.py`` at the paper profile (bf16, compiled) on the same device: a training
    iteration and an MCSS decision at state dims 4 and 60.
 
@@ -69,7 +72,76 @@ def device_checks(spec: str, work: Path) -> list[tuple[str, str, bool]]:
     rows.append(("evaluating networks on " + str(want), "; ".join(off) or "all", not off))
     rows.append(("checkpoint's train.device", run_cfg.train.device, run_cfg.train.device == spec))
     rows.append(repeated_evaluations(run))
+    rows.append(auto_precision(spec))
+    rows.append(resumed_on_current_device(spec, work))
+    rows.append(worker_releases_memory(spec, work))
     return rows
+
+
+def auto_precision(spec: str) -> tuple[str, str, bool]:
+    """precision=auto takes bf16 only where this GPU computes it natively (compute capability 8+)."""
+    from mdd.accel import compute_dtype
+
+    major, minor = torch.cuda.get_device_capability(torch.device(spec))
+    dtype = compute_dtype("auto", spec)
+    want = torch.bfloat16 if major >= 8 else None
+    return ("precision auto on this GPU", f"compute capability {major}.{minor}: {dtype or 'fp32'} "
+            f"(torch.cuda.is_bf16_supported() says {torch.cuda.is_bf16_supported()})", dtype == want)
+
+
+def _trial(number: int, work: Path, device: str, steps: int = 20):
+    from mdd.data import storage
+    from mdd.data.defaults import DatasetRef
+    from mdd.sweep.trial import TrialSpec
+    from mdd.tasks import get_task
+
+    task = get_task("maze2d-umaze")
+    path = work / "umaze.hdf5"
+    if not path.exists():
+        storage.save(task.generate_dataset(3000, seed=1, progress=False), path)
+    ref = DatasetRef.of(task, storage.load(path), str(path))
+    return TrialSpec(number=number, schedule="15x31", tasks=[task.name], datasets={task.name: ref}, profile="smoke",
+                     overrides={"train.steps": steps, "train.checkpoint_every": 10, "train.device": device,
+                                "plan.compile": True}, rungs=2, rung_episodes=1, episodes=2,
+                     work_dir=str(work / f"trial{number}"), track=False)
+
+
+def resumed_on_current_device(spec: str, work: Path) -> tuple[str, str, bool]:
+    """A trial interrupted on the CPU and resumed by a sweep now on CUDA trains on, and records, CUDA."""
+    from mdd import checkpoint
+    from mdd.sweep.trial import run_trial
+
+    class Dies:
+        def report(self, number, value, step):
+            raise SystemExit("interrupted")
+
+    cpu = _trial(90, work, "cpu")
+    try:
+        run_trial(cpu, Dies())
+    except SystemExit:
+        pass
+    run_trial(_trial(90, work, spec), None)
+    state = checkpoint.load(work / "trial90" / "maze2d-umaze" / "seed0")
+    device = json.loads(state["config"])["train"]["device"]
+    return ("a trial resumed after --device changed", f"started on cpu, resumed and recorded on {device}",
+            device.startswith("cuda"))
+
+
+def worker_releases_memory(spec: str, work: Path) -> tuple[str, str, bool]:
+    """Three compiled trials in one process, as a long-lived sweep worker runs them, releasing after
+    each: the memory held between trials does not grow with the trials."""
+    from mdd.accel import release_after_trial
+    from mdd.sweep.trial import run_trial
+
+    held = []
+    for n in range(3):
+        run_trial(_trial(100 + n, work, spec), None)
+        release_after_trial(spec)
+        torch.cuda.synchronize()
+        held.append(torch.cuda.memory_reserved() / 2**20)
+    ok = held[-1] <= held[0] * 1.1 + 8
+    return ("3 trials in one worker, released between", "reserved after each: " + ", ".join(f"{m:.0f}" for m in held)
+            + " MiB", ok)
 
 
 def repeated_evaluations(run: Path, n: int = 3) -> tuple[str, str, bool]:

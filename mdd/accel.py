@@ -46,8 +46,17 @@ def compute_dtype(precision: str, device: str | torch.device) -> torch.dtype | N
             _warn_slow_bf16()
         return torch.bfloat16
     if kind == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+        return torch.bfloat16 if cuda_has_bf16_units(device) else None
     return torch.bfloat16 if kind == "cpu" and cpu_has_bf16_units() else None
+
+
+def cuda_has_bf16_units(device: str | torch.device = "cuda") -> bool:
+    """bf16 computed natively: compute capability 8.0 (Ampere) or later. torch's is_bf16_supported()
+    also says yes where bf16 is only emulated (V100, T4: compute capability 7.x), several times
+    slower than fp32 there, so auto takes fp32 on those."""
+    index = torch.device(device).index
+    major, _ = torch.cuda.get_device_capability(torch.cuda.current_device() if index is None else index)
+    return major >= 8
 
 
 @functools.lru_cache(maxsize=1)
@@ -241,3 +250,17 @@ def _is_compile_failure(exc: Exception) -> bool:
     except Exception:
         return False
     return isinstance(exc, (BackendCompilerFailed, Unsupported, TorchRuntimeError)) or "inductor" in repr(exc).lower()
+
+
+def release_after_trial(device: str | None) -> None:
+    """What a long-lived sweep worker drops between trials. On CUDA: every compiled graph and the CUDA
+    graphs recorded for the last trial's networks (their weights' addresses are gone with the trial, so
+    the next trial records its own and none could serve it), then the allocator's cached blocks. On the
+    CPU, compiled graphs take the weights as inputs and serve the next trial: only garbage is collected."""
+    import gc
+
+    gc.collect()
+    if device and torch.device(device).type == "cuda" and torch.cuda.is_available():
+        torch.compiler.reset()
+        gc.collect()
+        torch.cuda.empty_cache()

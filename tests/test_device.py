@@ -133,3 +133,47 @@ def test_sweep_trials_get_their_device_and_gpu_share_from_the_cluster():
     with pytest.raises(ConfigError, match="reserves GPUs"):
         trial_device(cfg(device="cpu", gpus=1), _Cluster(2))
     assert trial_device(cfg(device="cpu"), None) == ("cpu", 0.0)  # --no-ray: this machine
+
+
+def test_auto_precision_on_cuda_takes_bf16_only_where_it_is_native(monkeypatch):
+    """torch says bf16 is supported on a V100 or T4 (emulated, several times slower than fp32); auto
+    must take fp32 there and bf16 from compute capability 8 (Ampere) on."""
+    import torch
+
+    from mdd import accel
+
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    for capability, want in (((7, 0), None), ((7, 5), None), ((8, 0), torch.bfloat16), ((9, 0), torch.bfloat16)):
+        monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None, c=capability: c)
+        assert accel.compute_dtype("auto", "cuda") is want, capability
+        assert accel.compute_dtype("bf16", "cuda") is torch.bfloat16  # asked for explicitly: given
+        assert accel.compute_dtype("fp32", "cuda") is None
+
+
+def test_a_resumed_run_trains_where_it_is_told_not_where_its_checkpoint_did(tmp_path, umaze_dataset_path):
+    """A sweep resumed with another --device: the trial's checkpoint names the old device, the resumed
+    training runs on, and records, the sweep's current one."""
+    import json
+
+
+    from mdd import checkpoint
+    from mdd.config import resolve
+    from mdd.data import storage
+    from mdd.tasks import get_task
+    from mdd.train import train
+
+    task = get_task("maze2d-umaze")
+    ds = storage.load(umaze_dataset_path)
+    cfg = resolve("smoke", overrides={"train.steps": 20, "train.checkpoint_every": 10})
+    run = tmp_path / "run"
+    train(task, task.dv_schedule, cfg, ds, run, progress=False, track=False, stop_after=10)
+    state = checkpoint.load(run)
+    config = json.loads(state["config"])
+    config["train"]["device"] = "cuda:3"  # as if it had trained on a GPU node
+    state["config"] = json.dumps(config)
+    checkpoint.save(state, run / checkpoint.NAME)
+    result = train(task, task.dv_schedule, cfg, ds, run, resume=True, progress=False, track=False,
+                   device_override="cpu")
+    assert result.step == 20
+    assert json.loads(checkpoint.load(run)["config"])["train"]["device"] == "cpu"

@@ -403,7 +403,12 @@ class TrialWorker:
 
     def run(self, spec: TrialSpec, reporter_handle, *after) -> TrialResult:
         # ``after``: the prewarms this worker's first trial waits for (Ray resolves them before the call)
-        return run_trial(spec, _ActorReporter(reporter_handle))
+        try:
+            return run_trial(spec, _ActorReporter(reporter_handle))
+        finally:
+            from mdd import accel
+
+            accel.release_after_trial(spec.overrides.get("train.device"))
 
 
 class ReportMailbox:
