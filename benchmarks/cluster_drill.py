@@ -16,20 +16,23 @@ so no token an earlier Ray left in ~/.ray can make it pass.
 The drill:
 1. drivers that cannot join (no token, a wrong token, an address nothing listens on) and a sweep
    on the two nodes with the default SQLite study are refused (exit 2, one line each);
-2. a 4-trial smoke sweep (2 workers, longer training so there is a middle to kill it in)
-   runs with trials on both nodes;
-3. once a trial on the worker node has written a checkpoint mid-training, every process of
-   the worker node (raylet, workers, agents) gets SIGKILL; a replacement worker node starts the
-   same way;
+2. a 4-trial smoke sweep (2 workers, longer training so there is a middle to kill it in) on a
+   user's D4RL-layout file that only the driver has (``--dataset``) runs with trials on both nodes;
+3. once a trial on the worker node has written a checkpoint mid-training, a third node joins in a
+   mount namespace without the shared directory, and every process of the worker node (raylet,
+   workers, agents) gets SIGKILL; its worker restarts on node 3, which must refuse the trial before
+   writing anything; then a replacement worker node starts as the first did;
 4. pass: the sweep exits 0 with its table; every trial COMPLETE exactly once in Optuna; exactly
    one MLflow trial run per trial and one training run per trial, task and seed on the server;
    the killed trial's attempts.log shows a second attempt resuming from the checkpoint step it
-   was killed after; no training step up to there was logged twice; the token is in no file the
-   sweep wrote. Exit 1 naming the first check that fails.
+   was killed after; no metric step of its training run logged twice over its whole history; every
+   trial read the user's file from the shared path by its content hash; node 3 refused its trial
+   and holds no file of the sweep; the token is in no file the sweep wrote. Exit 1 naming the first
+   check that fails.
 
 It stops only what it started (its own sessions, namespaces and PostgreSQL), never other Ray
 processes on the machine.
-Takes about 3-4 minutes on 2 cores. ``.ci/run`` runs it before the test suite.
+Takes about 5-6 minutes on 2 cores. ``.ci/run`` runs it before the test suite.
 """
 
 from __future__ import annotations
@@ -204,6 +207,20 @@ class Drill:
         return {str(d): sorted(str(p.relative_to(view / d.relative_to("/"))) for p in (view / d.relative_to("/")).rglob("*"))
                 for d in dirs}
 
+    def user_dataset(self) -> Path:
+        """A user's own data, as D4RL lays it out (its five keys and nothing of mdd's), in the driver's
+        directory only: the sweep must carry it to the nodes (a copy on the shared storage path)."""
+        import h5py
+
+        from mdd.tasks import get_task
+
+        path = self.driver / "umaze-d4rl.hdf5"
+        ds = get_task("maze2d-umaze").generate_dataset(20_000, seed=5, progress=False)
+        with h5py.File(path, "w") as f:
+            for key in ("observations", "actions", "rewards", "terminals", "timeouts"):
+                f.create_dataset(key, data=getattr(ds, key))
+        return path
+
     def nodes_alive(self, address: str) -> int:
         code = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False, configure_logging=False); "
                 "print(sum(n['Alive'] for n in ray.nodes()))")
@@ -376,7 +393,8 @@ def run(args) -> dict:
 
         print(f"2. {TRIALS} trials, 2 workers, on both nodes", flush=True)
         proc = drill.sweep(address, f"{pg}/optuna", tracking, "sweep",
-                           ["--trials", str(TRIALS), "--workers", "2", "--storage-path", str(drill.shared)])
+                           ["--trials", str(TRIALS), "--workers", "2", "--storage-path", str(drill.shared),
+                            "--dataset", str(drill.user_dataset())])
         output: list[str] = []
         import threading
 
@@ -476,6 +494,14 @@ def run(args) -> dict:
             check(max(steps) == STEPS, f"{key}: training reached step {max(steps)} of {STEPS}")
         check(not any(repeated.values()), f"no metric step of the killed trial's training run logged twice, over its "
               f"whole history (the killed attempt logged past its checkpoint at {killed_at}): {repeated}")
+        from mdd.data import loaders, storage
+
+        want = storage.content_hash(loaders.load_dataset(str(drill.driver / "umaze-d4rl.hdf5")))
+        specs = [json.loads((Path(t.user_attrs["work_dir"]) / "spec.json").read_text()) for t in counted]
+        refs = [s["datasets"]["maze2d-umaze"] for s in specs]
+        check(all(r["sha256"] == want and r["path"].startswith(str(drill.shared)) for r in refs),
+              f"every trial trained on the user's D4RL file, read from the shared storage path by its content "
+              f"hash: {sorted({(r['path'], r['sha256'][:12]) for r in refs})}")
         refusals = [line.strip() for line in text.splitlines() if "refused by its node" in line]
         check(bool(refusals) and all("not this sweep's trial root" in line for line in refusals),
               f"node 3 refused {len(refusals)} trial(s), for the missing shared directory")

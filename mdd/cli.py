@@ -112,6 +112,25 @@ def resolve_dataset(task, source: str | None, size: int | None = None, seed: int
     return defaults.default_dataset(task, size, seed, progress, root)
 
 
+def dataset_args(values: list[str], tasks: list[str]) -> dict[str, str]:
+    """``--dataset [TASK=]FILE|minari:ID`` (repeatable) as task -> source; a bare source only when
+    the command has one task."""
+    out: dict[str, str] = {}
+    for value in values:
+        task, sep, source = value.partition("=")
+        if not sep or ":" in task or "/" in task or task.endswith(".hdf5"):
+            if len(tasks) != 1:
+                raise MddError(f"--dataset {value}: with {len(tasks)} tasks say which: --dataset TASK=FILE "
+                               f"(tasks: {', '.join(tasks)})")
+            task, source = tasks[0], value
+        if task not in tasks:
+            raise MddError(f"--dataset {value}: {task!r} is not one of this command's tasks ({', '.join(tasks)})")
+        if task in out:
+            raise MddError(f"--dataset: task {task} given twice")
+        out[task] = source
+    return out
+
+
 # -- mdd-data -----------------------------------------------------------------------------------
 def data_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-data", description="Generate and inspect offline datasets.")
@@ -316,6 +335,9 @@ def sweep_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--storage-path", type=Path, default=None, metavar="DIR",
                         help="a directory every node mounts: trial directories, checkpoints and datasets live there "
                              "(needed on a cluster of several nodes)")
+    parser.add_argument("--dataset", action="append", default=[], metavar="[TASK=]FILE|minari:ID",
+                        help="train on your own data (D4RL keys, or a local Minari dataset) instead of the generated "
+                             "default; TASK= picks the task when the sweep has several (repeatable)")
     parser.add_argument("--wait-for-nodes", type=float, default=0.0, metavar="SECONDS",
                         help="a cluster short of --workers' CPUs/GPUs: wait this long for nodes to join (default: "
                              "refuse at once)")
@@ -353,6 +375,7 @@ def sweep_main(argv: list[str] | None = None) -> int:
                             use_ray=not args.no_ray, seed=args.seed, track=not args.no_mlflow, overrides=overrides,
                             tasks=args.tasks.split(",") if args.tasks else None, storage_path=args.storage_path,
                             wait_for_nodes=args.wait_for_nodes)
+        opts.datasets = dataset_args(args.dataset, [t.name for t in opts.domain_tasks()])
         if args.pending_timeout is not None:
             if args.pending_timeout <= 0:
                 raise ConfigError(f"--pending-timeout {args.pending_timeout:g} must be > 0")
@@ -363,9 +386,12 @@ def sweep_main(argv: list[str] | None = None) -> int:
             from mdd.data.defaults import DatasetRef
 
             task.reference_scores()  # computed once here rather than by every worker
+            user = opts.datasets.get(task.name)
             size = cfg.data.size or task.default_dataset_size
-            ds, source = resolve_dataset(task, None, size, root=root)
+            ds, source = resolve_dataset(task, user, size, root=root)
             task.check_trainable(ds, task.dv_schedule)
+            if user:  # every node reads it where the driver put it, checked by its content hash
+                return DatasetRef.shared(task, ds, source, root)
             return DatasetRef.of(task, ds, source, size)
 
         start = time.perf_counter()
@@ -440,6 +466,8 @@ def report_main(argv: list[str] | None = None) -> int:
                      help="run only these of the table's schedules (repeatable; 'bc' for the BC baseline)")
     abl.add_argument("--bc", action="store_true", help="the BC baseline too (Table 1's BC row)")
     abl.add_argument("--episodes", type=int, default=None, help="evaluation episodes (default: the profile's)")
+    abl.add_argument("--dataset", action="append", default=[], metavar="[TASK=]FILE|minari:ID",
+                     help="train and evaluate on your own data instead of the generated default (repeatable)")
     abl.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="config override (repeatable)")
     abl.add_argument("--out", type=Path, default=Path("runs") / "ablations",
                      help="run folders, OUT/TASK/SCHEDULE/HASH/seedN, HASH that of the run's settings (the ledger's "

@@ -54,13 +54,31 @@ class DatasetRef:
     @classmethod
     def of(cls, task, ds: storage.Dataset, path: str, size: int = 0, seed: int = 0) -> "DatasetRef":
         """The reference to ``ds``, read from ``path``; ``size`` > 0 marks it a generated default."""
-        return cls(task.name, str(Path(path).resolve()), storage.content_hash(ds), size, seed)
+        where = path if str(path).startswith(loaders.MINARI_PREFIX) else str(Path(path).resolve())
+        return cls(task.name, where, storage.content_hash(ds), size, seed)
+
+    @classmethod
+    def shared(cls, task, ds: storage.Dataset, source: str, root: Path | None) -> "DatasetRef":
+        """A user's dataset for a sweep's trials: with a shared ``root`` (the sweep's --storage-path),
+        a copy there (named by its content hash, written once) that every node reads; a Minari id is
+        read from each node's own Minari store and checked by content the same way."""
+        digest = storage.content_hash(ds)
+        if root is None or str(source).startswith(loaders.MINARI_PREFIX):
+            return cls(task.name, source if str(source).startswith(loaders.MINARI_PREFIX)
+                       else str(Path(source).resolve()), digest)
+        root = Path(root)
+        if Path(source).resolve().is_relative_to(root.resolve()):
+            return cls(task.name, str(Path(source).resolve()), digest)
+        copy = root / f"{task.name}-{digest[:12]}-{Path(source).name}"
+        if not copy.exists():
+            storage.save(ds, copy)
+        return cls(task.name, str(copy.resolve()), digest)
 
     def open(self, task) -> storage.Dataset:
         """The dataset, read from ``path`` or rebuilt on this node; a content mismatch is a DatasetError."""
         path = Path(self.path)
-        if path.exists():
-            ds = loaders.load_dataset(str(path), task)
+        if self.path.startswith(loaders.MINARI_PREFIX) or path.exists():
+            ds = loaders.load_dataset(self.path, task)
         elif self.size:
             ds, where = default_dataset(task, self.size, self.seed, progress=False)
             path = Path(where)

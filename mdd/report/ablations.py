@@ -32,6 +32,7 @@ class Request:
     bc: bool
     overrides: dict[str, Any] = field(default_factory=dict)
     episodes: int | None = None
+    datasets: dict[str, str] = field(default_factory=dict)  # task -> the user's dataset (else generated)
 
     def config(self, run: PlannedRun):
         from mdd.config import resolve
@@ -42,7 +43,14 @@ class Request:
         task.check_config(cfg)
         return cfg
 
-    def wanted(self, run: PlannedRun) -> tuple[str, int, str, int, str | None]:
+    def data(self, task: str) -> str:
+        """Which data a measurement of ``task`` must have: "generated", or "user:FILE" for --dataset."""
+        from mdd.report.tables import user_data_label
+
+        source = self.datasets.get(task)
+        return user_data_label(source) if source else "generated"
+
+    def wanted(self, run: PlannedRun) -> tuple[str, int, str, int, str | None, str]:
         from mdd import accel
         from mdd import device as devices
         from mdd.report.variants import variant_of
@@ -54,7 +62,7 @@ class Request:
         precision = None if run.method == "bc" else accel.precision_name(
             accel.compute_dtype(cfg.train.precision, devices.resolve(cfg.train.device)))
         return (self.profile, steps, variant_of(cfg.to_dict(), self.profile, run.task, run.method),
-                self.episodes or cfg.eval.episodes, precision)
+                self.episodes or cfg.eval.episodes, precision, self.data(run.task))
 
     def missing(self, have: list) -> list[PlannedRun]:
         """The runs asked for that no measurement in ``have`` matches."""
@@ -121,8 +129,10 @@ def request_from_args(args: argparse.Namespace) -> Request:
     if args.device is not None:
         overrides["train.device"] = args.device
     resolve(profile, None, overrides)  # bad profile or override: one line, before any work
+    from mdd.cli import dataset_args
+
     return Request(args.domain, profile, tasks, schedules, range(first_seed, first_seed + args.seeds), bc,
-                   overrides, args.episodes)
+                   overrides, args.episodes, dataset_args(getattr(args, "dataset", []), tasks))
 
 
 def measured(ledger_path: Path | None) -> list:
@@ -179,7 +189,12 @@ def run_missing(request: Request, todo: list[PlannedRun], out: Path, ledger_path
             if not request.still_missing(measured(ledger_path), run):
                 print(f"[{k}/{len(todo)}] {run.name}: measured meanwhile", flush=True)
                 continue
-            dataset, source = defaults.default_dataset(task, cfg.data.size or None, 0, progress, None)
+            if run.task in request.datasets:
+                from mdd.cli import resolve_dataset
+
+                dataset, source = resolve_dataset(task, request.datasets[run.task])
+            else:
+                dataset, source = defaults.default_dataset(task, cfg.data.size or None, 0, progress, None)
             schedule = task.validate_schedule(run.schedule or str(task.dv_schedule))
             train(task, schedule, cfg, dataset, folder, resume=(folder / checkpoint.NAME).exists(),
                   profile=request.profile, dataset_source=source, method=run.method, progress=progress,

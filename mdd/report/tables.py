@@ -494,17 +494,27 @@ def table_schedules(domain: str, extra: tuple[str, ...] = ()) -> list[str]:
     return list(dict.fromkeys(wanted))
 
 
+def user_data_label(source: str) -> str:
+    """How a user's dataset (a file or minari:ID) is told apart in a request: by its name."""
+    return "user:" + Path(source).name  # as the ledger records a run's dataset
+
+
+def _data_of(m: "Measurement") -> str:
+    return "generated" if m.data == "generated" else "user:" + m.dataset.split(" gen ")[0]
+
+
 def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], seeds: Iterable[int], bc: bool,
-                 wanted: Callable[[PlannedRun], tuple[str, int, str, int, str | None]]) -> list[PlannedRun]:
+                 wanted: Callable[[PlannedRun], tuple]) -> list[PlannedRun]:
     """The runs of ``schedules`` (and BC) x ``tasks`` x training ``seeds`` that no measurement
     matches. ``wanted(run)`` is what a match must have: (profile, training steps, variant, episodes at
-    least, precision or None for any); a match is also of today's recipe, trained and evaluated, on
-    generated data."""
+    least, precision or None for any[, data: "generated" (the default) or "user:NAME"]); a match is
+    also of today's recipe, trained and evaluated."""
     recipe = str(provenance.RECIPE)
     have: dict[tuple, dict[str, int]] = {}
     for m in ms:
-        if m.recipe == recipe and m.data == "generated":
-            by_precision = have.setdefault((m.task, m.method, m.schedule, m.seed, m.profile, m.steps, m.variant), {})
+        if m.recipe == recipe:
+            key = (m.task, m.method, m.schedule, m.seed, m.profile, m.steps, m.variant, _data_of(m))
+            by_precision = have.setdefault(key, {})
             by_precision[m.precision] = max(by_precision.get(m.precision, 0), m.episodes)
     methods = [("mdd", s) for s in schedules] + ([("bc", "")] if bc else [])
     out = []
@@ -512,8 +522,9 @@ def missing_runs(ms: list[Measurement], tasks: list[str], schedules: list[str], 
         for task in tasks:
             for seed in seeds:
                 run = PlannedRun(task, method, schedule, seed)
-                profile, steps, variant, episodes, precision = wanted(run)
-                measured = have.get((task, method, schedule, seed, profile, steps, variant), {})
+                profile, steps, variant, episodes, precision, *data = wanted(run)
+                data = data[0] if data else "generated"
+                measured = have.get((task, method, schedule, seed, profile, steps, variant, data), {})
                 most = max((n for p, n in measured.items() if precision is None or p == precision), default=-1)
                 if most < episodes:
                     out.append(run)

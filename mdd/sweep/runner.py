@@ -65,6 +65,7 @@ class SweepOptions:
     overrides: dict[str, Any] = field(default_factory=dict)
     tasks: list[str] | None = None  # a subset of the domain's tasks (default: all of them)
     storage_path: Path | None = None  # a directory every node mounts: trial dirs and datasets live there
+    datasets: dict[str, str] = field(default_factory=dict)  # task -> the user's dataset (--dataset)
     wait_for_nodes: float = 0.0  # seconds to wait for a cluster to grow to --workers' resources
     pending_timeout: float = PENDING_TIMEOUT  # seconds a trial may wait for its worker to be placed
 
@@ -201,8 +202,11 @@ def _settings(opts: SweepOptions) -> dict[str, Any]:
     overrides, seeds and tasks (the device, trial count and workers may change)."""
     space = {k: v for k, v in asdict(opts.space).items() if k != "source"}
     overrides = {k: str(v) for k, v in opts.overrides.items() if k not in ("train.device", "train.gpus")}
-    return json.loads(json.dumps({"space": space, "overrides": overrides, "seeds": opts.seeds,
-                                  "tasks": sorted(opts.tasks) if opts.tasks else None}, default=str))
+    settings = {"space": space, "overrides": overrides, "seeds": opts.seeds,
+                "tasks": sorted(opts.tasks) if opts.tasks else None}
+    if opts.datasets:
+        settings["datasets"] = dict(sorted(opts.datasets.items()))
+    return json.loads(json.dumps(settings, default=str))
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
