@@ -143,3 +143,50 @@ def token_cluster(tmp_path_factory):
     yield start
     for cluster in started:
         cluster.stop()
+
+
+@pytest.fixture
+def postgres(tmp_path_factory):
+    """A PostgreSQL server of this machine's (Debian's initdb/pg_ctl, run as the postgres user) on a
+    free port with password authentication: yields (host:port, make_db(user, password) -> None)."""
+    import glob
+    import shutil
+    import socket
+    import subprocess
+
+    bins = sorted(glob.glob("/usr/lib/postgresql/*/bin"))
+    if os.geteuid() != 0 or not bins:
+        pytest.skip(MACHINE_SKIP + "PostgreSQL server binaries and root (to run them as postgres) are needed")
+    import tempfile
+    from pathlib import Path
+
+    pg = bins[-1]
+    root = Path(tempfile.mkdtemp(prefix="mdd-pg-"))  # pytest's own folders are closed to other users
+    root.chmod(0o755)
+    data = root / "data"
+    data.mkdir()
+    shutil.chown(data, "postgres", "postgres")
+    pwfile = root / "pw"
+    pwfile.write_text("admin-pw\n")
+    shutil.chown(pwfile, "postgres", "postgres")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    as_pg = ["runuser", "-u", "postgres", "--"]
+    subprocess.run(as_pg + [f"{pg}/initdb", "-D", str(data), "-A", "scram-sha-256", "-U", "postgres",
+                            "--pwfile", str(pwfile)], check=True, capture_output=True)
+    subprocess.run(as_pg + [f"{pg}/pg_ctl", "-D", str(data), "-l", str(data / "server.log"), "-w", "-o",
+                            f"-p {port} -k {data} -c listen_addresses=127.0.0.1", "start"], check=True, capture_output=True)
+    env = {**os.environ, "PGPASSWORD": "admin-pw"}
+
+    def make_db(user: str, password: str, db: str) -> None:
+        sql = f"CREATE USER {user} PASSWORD '{password}'; CREATE DATABASE {db} OWNER {user};"
+        for statement in sql.split("; "):
+            subprocess.run(["psql", "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", "-c", statement],
+                           env=env, check=True, capture_output=True)
+
+    try:
+        yield f"127.0.0.1:{port}", make_db
+    finally:
+        subprocess.run(as_pg + [f"{pg}/pg_ctl", "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        shutil.rmtree(root, ignore_errors=True)
