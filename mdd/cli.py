@@ -217,7 +217,14 @@ def train_main(argv: list[str] | None = None) -> int:
         _device(device or (None if args.resume else cfg.train.device))  # no CUDA here: one line, before any work
         label = str(schedule).replace(",", "_") if args.method == "mdd" else args.method
         run_dir = args.out or Path("runs") / task.name / label
+        done = 0
+        if args.resume:  # the checkpoint's config and step, not the profile's, bound the curve
+            cfg, done = _checkpoint_config(run_dir)
         budgets = _eval_steps(args.eval_at, cfg.bc.steps if args.method == "bc" else cfg.train.steps)
+        passed = [b for b in budgets if b < done or (b == done and (run_dir / f"eval-step{b}.json").exists())]
+        if passed:
+            print(f"--eval-at {','.join(map(str, passed))}: passed by the checkpoint at step {done}, not evaluated again")
+        budgets = [b for b in budgets if b not in passed]
         size = args.dataset_size or cfg.data.size or None
         ds, source = resolve_dataset(task, args.dataset, size, progress=not args.quiet)
         if args.method == "mdd":
@@ -234,6 +241,15 @@ def train_main(argv: list[str] | None = None) -> int:
         return 0
 
     return _run("mdd-train", body, parser, argv)
+
+
+def _checkpoint_config(run_dir: Path):
+    """The config and step of the checkpoint a resumed run continues from."""
+    from mdd import checkpoint
+    from mdd.config import Config
+
+    state = checkpoint.load(Path(run_dir) / checkpoint.NAME)
+    return Config.from_dict(json.loads(state["config"])), int(state["step"])
 
 
 def _eval_steps(text: str | None, total: int) -> list[int]:

@@ -55,6 +55,20 @@ def test_eval_at_records_a_learning_curve(capsys, tmp_path, umaze_dataset_path):
     assert len(ledger.read(book)) == 2
 
 
+def test_a_resumed_curve_goes_by_its_checkpoint(capsys, tmp_path, umaze_dataset_path):
+    """A curve trained past the profile's steps resumes with the same --eval-at: the checkpoint's
+    train.steps bounds it, points already evaluated are not evaluated again, the rest are."""
+    run, book = tmp_path / "run", tmp_path / "runs.jsonl"
+    first = ["maze2d-umaze", "--profile", "smoke", "--dataset", str(umaze_dataset_path), "--out", str(run),
+             "--episodes", "2", "--ledger", str(book), "--quiet"]
+    assert train_main([*first, "--set", "train.steps=40", "--eval-at", "10"]) == 0  # stops after its last point
+    capsys.readouterr()
+    assert train_main([*first, "--resume", "--eval-at", "10,30,40"]) == 0  # 30 > the smoke profile's 20
+    out = capsys.readouterr().out
+    assert "--eval-at 10: passed by the checkpoint at step 10, not evaluated again" in out
+    assert [r["steps"] for r in ledger.read(book)] == [10, 30, 40]
+
+
 def test_config_hash_ignores_seed_and_threads_only():
     from mdd.config import resolve
 
