@@ -135,6 +135,7 @@ class Compiled:
         self.config: dict = {}  # inductor options patched around each call (frozen graphs only)
         self.options: dict = {}  # inductor options given to torch.compile
         self.mode: str | None = None
+        self.compiled_calls = 0  # calls the compiled graph answered (a fallback to eager stops the count)
         kind = torch.device(device).type
         if enabled and _can_compile():
             if inference and kind == "cpu" and freeze:
@@ -182,7 +183,9 @@ class Compiled:
         while self.compiled is not None:
             try:
                 with _inductor_config(self.config), cpu_gemm.library(self.gemm):
-                    return self.compiled(*args)
+                    out = self.compiled(*args)
+                self.compiled_calls += 1
+                return out
             except Exception as exc:
                 if not self.recover(exc):
                     raise

@@ -44,6 +44,7 @@ class EvalResult:
     method: str = "mdd"  # "mdd" (the planner, under ``schedule``) or "bc"
     recipe: int | None = None  # the evaluating code's computation version (the run's own may be older)
     precision: str = ""  # how the policy's networks computed here ("bf16", "fp32"); "" before it was recorded
+    compiled: bool | None = None  # every planner network answered by its compiled graph (None: BC, or unknown)
 
     def summary(self) -> str:
         return (f"{self.task} {self.schedule or self.method}: normalized {self.normalized_mean:.1f} ± {self.normalized_se:.1f} "
@@ -122,6 +123,7 @@ def evaluate(run_dir: str | os.PathLike, episodes: int | None = None, seed: int 
         episode_seeds=[episode_seed(seed, 0), episode_seed(seed, episodes - 1)],
         method=state.get("method", "mdd"), recipe=provenance.RECIPE,
         precision=accel.precision_name(getattr(planner, "dtype", None)),
+        compiled=getattr(planner, "compiled", None),
     )
     path = atomic.write_json(Path(run_dir) / EVAL_FILE, asdict(result), indent=2)
     # one copy per evaluated step too: a learning curve's earlier points keep their episodes

@@ -67,6 +67,11 @@ class MCSSPlanner:
 
                 raise MddError("plan.clip needs the data's range, which this checkpoint predates: train it again")
 
+    @property
+    def compiled(self) -> bool:
+        """Whether every network has answered through its compiled graph (none fell back to eager)."""
+        return all(net.is_compiled and net.compiled_calls > 0 for net in (self.denoiser, self.critic, self.invdyn))
+
     def close(self) -> None:
         """Drop this planner's frozen graphs from torch.compile's caches. Each holds these weights as
         constants, no later planner can use it, and every one counts against dynamo's recompile limit

@@ -212,17 +212,28 @@ def kill_open_runs(parent_run_id: str) -> int:
     """Mark every RUNNING run nested under ``parent_run_id`` (at any depth) KILLED; how many were."""
     c = client()
     parent = _retrying(c.get_run, parent_run_id)
-    killed, parents = 0, [parent_run_id]
-    while parents:
-        ids = ", ".join(f"'{p}'" for p in parents[:100])
-        parents = parents[100:]
-        children = _retrying(c.search_runs, [parent.info.experiment_id],
-                             filter_string=f"tags.`{PARENT_TAG}` IN ({ids})", max_results=5000)
-        for child in children:
-            parents.append(child.info.run_id)
-            if child.info.status == "RUNNING":
-                _retrying(c.set_terminated, child.info.run_id, status="KILLED")
-                killed += 1
+    running = _retrying(c.search_runs, [parent.info.experiment_id],
+                        filter_string="attributes.status = 'RUNNING'", max_results=5000)
+    parents = {r.info.run_id: r.data.tags.get(PARENT_TAG) for r in running}
+
+    def parent_of(run_id: str) -> str | None:
+        if run_id not in parents:
+            parents[run_id] = _retrying(c.get_run, run_id).data.tags.get(PARENT_TAG)
+        return parents[run_id]
+
+    def nested(run_id: str) -> bool:
+        seen = set()
+        while (run_id := parent_of(run_id)) and run_id not in seen:
+            if run_id == parent_run_id:
+                return True
+            seen.add(run_id)
+        return False
+
+    killed = 0
+    for run in running:
+        if nested(run.info.run_id):
+            _retrying(c.set_terminated, run.info.run_id, status="KILLED")
+            killed += 1
     return killed
 
 

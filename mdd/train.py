@@ -334,6 +334,11 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
                 checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "", "dataset": dataset_source,
                                                     "train_seconds": elapsed}), ckpt_path)
         bar.close()
+        losses_fn = getattr(trainer, "losses_fn", None)
+        if losses_fn is not None and trainer.step > (int(state["step"]) if state is not None else 0):
+            # whether the compiled graph answered this piece's steps (False: eager, or fell back to it)
+            info["compiled"] = bool(losses_fn.is_compiled and losses_fn.compiled_calls > 0)
+            _write_json(run_dir / RUN_FILE, info)
         seconds = time.perf_counter() - start
         # cumulative over resumed pieces, so a learning curve's points carry their whole cost
         tracker.metrics({"time/train_seconds": seconds_before + seconds}, step=trainer.step)

@@ -71,6 +71,7 @@ def test_compiled_networks_match_eager_in_training_and_inference():
     torch.testing.assert_close(out, reference, atol=1e-5, rtol=1e-4)
     for g, p in zip(grads, model.parameters()):
         torch.testing.assert_close(g, p.grad, atol=1e-5, rtol=1e-4)
+    assert train_fn.is_compiled and train_fn.compiled_calls == 1  # the compiled graph answered, no fallback
 
     frozen = accel.Compiled(model.eval(), enabled=True, device="cpu", inference=True)
     with torch.no_grad():
@@ -78,6 +79,7 @@ def test_compiled_networks_match_eager_in_training_and_inference():
         reference = model(x, t)
         with accel.autocast(torch.bfloat16, "cpu"):  # bf16 compute, close to fp32
             torch.testing.assert_close(frozen(x, t).float(), reference, atol=0.05, rtol=0.05)
+    assert frozen.frozen and frozen.compiled_calls == 2
 
 
 def test_a_failing_compiler_falls_back_to_eager_once(monkeypatch, caplog):

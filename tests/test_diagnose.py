@@ -25,8 +25,13 @@ class _OraclePlanner:
     def first_target(self, obs):
         return self.windows.windows(self._rows(obs))[:, 1]
 
-    def actions_toward(self, obs, target):  # a perfect inverse dynamics: the data's own actions
-        return self.windows.actions[self._rows(obs)]
+    def actions_toward(self, obs, target):
+        """A perfect inverse dynamics: the data's own action toward the data's own s_{t+K_1}, off
+        by the target's distance from it otherwise (so a diagnosis must pass the right target)."""
+        rows = self._rows(obs)
+        true_next = self.windows.obs[torch.minimum(rows + self.windows.schedule.first_jump,
+                                                   self.windows.policy_last[rows])]
+        return self.windows.actions[rows] + (target - true_next).norm(dim=-1, keepdim=True)
 
 
 def test_a_perfect_planner_and_inverse_dynamics_diagnose_as_the_data(umaze_dataset_path):
@@ -53,8 +58,12 @@ class _LinePlanner:
         sign = 1 - 2 * (obs[:, :1].round().long() % 2) if self.dither else 1
         return obs + sign * self.overshoot * self.move
 
-    def actions_toward(self, obs, target):
-        return self.windows.actions[obs[:, 0].round().long()] + self.action_error
+    def actions_toward(self, obs, target):  # exact toward the data's next state, off by the miss otherwise
+        rows = obs[:, 0].round().long()
+        true_next = self.windows.obs[torch.minimum(rows + self.windows.schedule.first_jump,
+                                                   self.windows.policy_last[rows])]
+        miss = (target - true_next).norm(dim=-1, keepdim=True)
+        return self.windows.actions[rows] + self.action_error + miss
 
 
 def test_the_checks_measure_what_they_say_on_a_hand_made_stream():

@@ -93,6 +93,46 @@ def test_sampler_solvers_agree_on_a_model_that_knows_the_answer():
         torch.testing.assert_close(out, target, atol=1e-4, rtol=1e-4)
 
 
+def test_dpm_solver_2m_takes_its_second_order_step_worked_by_hand():
+    """A denoiser whose clean estimate moves between steps (x0_hat = t + x / 2, one state, one token
+    after the clamped first): the three steps of DPM-Solver++(2M) from x_T = 0, written out here from
+    the method's formulas (Lu et al. 2022, data prediction), one first-order step, then one second-
+    order, then the clean estimate reported. DDIM (first order throughout) lands elsewhere."""
+    import math
+
+    sde = VPSDE()
+
+    def x0_hat(x, t):
+        return t + 0.5 * x
+
+    class Moving(torch.nn.Module):
+        def forward(self, x, t):
+            alpha, sigma = sde.alpha_sigma(t)
+            return (x - alpha[:, None, None] * x0_hat(x, t[:, None, None])) / sigma[:, None, None]
+
+    steps = 3
+    ts = [1.0 - (1.0 - sde.t_eps) * i / steps for i in range(steps + 1)]
+    a = [sde._scalar_alpha_sigma(t)[0] for t in ts]
+    s = [sde._scalar_alpha_sigma(t)[1] for t in ts]
+    lam = [math.log(a_ / s_) for a_, s_ in zip(a, s)]
+    h0, h1 = lam[1] - lam[0], lam[2] - lam[1]
+    x = 0.0
+    d0 = x0_hat(x, ts[0])
+    x1 = (s[1] / s[0]) * x - a[1] * math.expm1(-h0) * d0  # DPM-Solver++ 1 (= DDIM)
+    d1 = x0_hat(x1, ts[1])
+    r = h0 / h1
+    d = (1 + 1 / (2 * r)) * d1 - (1 / (2 * r)) * d0  # the 2M correction
+    x2 = (s[2] / s[1]) * x1 - a[2] * math.expm1(-h1) * d
+    want = x0_hat(x2, ts[2])  # the last step reports the clean estimate
+    first = torch.zeros(1, 1)
+    got = sde.sample(Moving(), first, 2, steps, temperature=0.0, solver="dpm++2m")
+    assert got[0, 1, 0].item() == pytest.approx(want, rel=1e-5)
+    x2_ddim = (s[2] / s[1]) * x1 - a[2] * math.expm1(-h1) * d1
+    ddim = sde.sample(Moving(), first, 2, steps, temperature=0.0, solver="ddim")
+    assert ddim[0, 1, 0].item() == pytest.approx(x0_hat(x2_ddim, ts[2]), rel=1e-5)
+    assert abs(want - x0_hat(x2_ddim, ts[2])) > 1e-3  # the second-order term is not zero here
+
+
 def test_ddim_is_the_x0_form_of_dvs_update():
     """The sampler's one scaled add per step equals DDIM written through the clean estimate."""
     sde, first = VPSDE(), torch.randn(3, 2)

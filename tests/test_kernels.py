@@ -171,11 +171,16 @@ def test_a_frozen_inference_graph_runs_the_in_place_kernel_like_eager():
     net = mlp(32).eval()
     x = torch.randn(3, 7, 32)
     fn = accel.Compiled(net, enabled=True, device="cpu", inference=True, autotune=False)
+    from torch._inductor.utils import run_and_get_code  # the code inductor generated for the call
+
     with torch.no_grad():
-        torch.testing.assert_close(fn(x), net(x), atol=1e-5, rtol=1e-4)
+        got, code = run_and_get_code(fn, x)
+        torch.testing.assert_close(got, net(x), atol=1e-5, rtol=1e-4)
         with accel.autocast(torch.bfloat16, "cpu"):
-            out, ref = fn(x), net(x)
-    assert fn.is_compiled
+            (out, bf16_code), ref = run_and_get_code(fn, x), net(x)
+    assert fn.is_compiled and fn.compiled_calls == 2
+    for generated in (code, bf16_code):  # the frozen graph calls the in-place kernel, in fp32 and bf16
+        assert "mdd.gelu_tanh_" in " ".join(generated)
     torch.testing.assert_close(out.float(), ref.float(), atol=0.02, rtol=0.02)
 
 
@@ -303,3 +308,39 @@ def test_a_fresh_lock_of_a_killed_builder_is_removed_once_the_builder_lock_is_he
     lock.touch()
     kernels._clear_stale_build_lock(directory)  # without the builder lock a young lock is kept
     assert lock.exists()
+
+
+ZEN3_CPUINFO = """processor\t: 0
+vendor_id\t: AuthenticAMD
+cpu family\t: 25
+model\t\t: 1
+model name\t: AMD EPYC 7B13
+flags\t\t: fpu vme de pse tsc msr pae mce cx8 apic sep mtrr sse sse2 ht syscall nx mmxext fxsr_opt pdpe1gb rdtscp lm constant_tsc rep_good nopl pni pclmulqdq ssse3 fma cx16 sse4_1 sse4_2 x2apic movbe popcnt aes xsave avx f16c rdrand hypervisor lahf_lm cmp_legacy cr8_legacy abm sse4a misalignsse 3dnowprefetch osvw topoext ssbd ibrs ibpb stibp vmmcall fsgsbase bmi1 avx2 smep bmi2 erms invpcid rdseed adx smap clflushopt clwb sha_ni xsaveopt xsavec xgetbv1 xsaves clzero xsaveerptr arat npt nrip_save umip vaes vpclmulqdq rdpid fsrm
+bugs\t\t: sysret_ss_attrs spectre_v1 spectre_v2
+
+processor\t: 1
+flags\t\t: fpu
+"""
+SAPPHIRE_RAPIDS_FLAGS = ("fpu sse sse2 ssse3 fma sse4_1 sse4_2 avx f16c avx2 avx512f avx512dq avx512cd avx512bw avx512vl "
+                         "avx512_bf16 amx_bf16 amx_tile amx_int8")
+
+
+@pytest.mark.parametrize("text, machine, avx512, worth", [
+    (ZEN3_CPUINFO, "x86_64", False, True),  # AVX2 and FMA, no AVX-512: the AVX2 build
+    (f"processor\t: 0\nflags\t\t: {SAPPHIRE_RAPIDS_FLAGS}\n", "x86_64", True, True),
+    ("processor\t: 0\nflags\t\t: fpu sse sse2 avx\n", "x86_64", False, False),  # no AVX2: inductor's code
+    ("processor\t: 0\nFeatures\t: fp asimd evtstrm aes pmull sha1 sha2 crc32\n", "aarch64", False, False),
+    (f"processor\t: 0\nflags\t\t: {SAPPHIRE_RAPIDS_FLAGS}\n", "aarch64", True, False),  # flags alone are not enough
+    ("", "x86_64", False, False),
+])
+def test_cpu_flags_and_the_kernels_machine_test_on_sample_cpuinfo(text, machine, avx512, worth):
+    """The test that decides whether the kernels build (and whether their tests are a machine-fact skip)."""
+    flags = kernels.parse_cpu_flags(text)
+    assert kernels.has_avx512(flags) is avx512
+    assert kernels.worthwhile(flags, machine) is worth
+
+
+def test_the_first_processors_flags_are_read():
+    flags = kernels.parse_cpu_flags(ZEN3_CPUINFO)
+    assert {"avx2", "fma", "sse4_2"} <= flags and "bugs" not in flags and len(flags) > 50
+    assert kernels.worthwhile() == kernels.worthwhile(kernels.cpu_flags(), __import__("platform").machine())

@@ -151,6 +151,8 @@ def test_nine_evaluations_in_one_process_stay_compiled(freeze):
             agent.cfg = resolve("smoke", overrides={"plan.candidates": 8, "plan.compile": False, "plan.precision": "fp32"})
             eager = MCSSPlanner(agent, norm, seed=n)
             torch.testing.assert_close(compiled.act(obs), eager.act(obs), atol=1e-5, rtol=0)
+            for net in (compiled.denoiser, compiled.critic, compiled.invdyn):  # each answered by its graph
+                assert net.is_compiled and net.compiled_calls > 0, type(net.module).__name__
             compiled.close()
     finally:
         dynamo_log.removeHandler(records)

@@ -1,6 +1,5 @@
 import csv
 import json
-from importlib import resources
 
 import pytest
 
@@ -82,23 +81,44 @@ def _row(table, method, source="measured", note_has=""):
     return rows[0]
 
 
-def test_published_rows_reproduce_the_paper():
+# Typed from the paper's LaTeX (shared/paper/mixed-density-diffuser.tex, Tables 1 and 2), not read from
+# the CSV the tables are built from: a wrong transcription in mdd/report/data fails here.
+PAPER_TABLE1 = {
+    # kitchen mixed, partial, avg | antmaze L-diverse, L-play, M-diverse, M-play, avg | maze2d L, M, umaze, avg
+    "BC": ("47.5", "33.8", "40.7", "0.0", "0.0", "0.0", "0.0", "0.0", "5", "30.3", "3.8", "13.0"),
+    "DQL": ("62.6", "60.5", "61.6", "56.6", "46.4", "78.6", "76.6", "64.6", None, None, None, None),
+    "HD": ("71.7", "73.3", "72.5", "83.6", None, "88.7", None, None, "128.4", "135.6", "155.8", "139.9"),
+    "DV": ("73.6", "94.0", "83.8", "80.0", "76.4", "87.4", "89.0", "83.2", "203.6", "150.7", "136.6", "163.6"),
+    "MDD": ("75.0", "99.7", "87.4", "80.7", "77.3", "87.3", "88.7", "83.5", "206.1", "154.5", "138.3", "166.3"),
+}
+PAPER_TABLE2 = {
+    ("kitchen", "DV-5"): ("74.7", "99.4", "87.05"), ("kitchen", "DV-6"): ("74.65", "98.5", "86.6"),
+    ("kitchen", "MDD"): ("75.0", "99.7", "87.4"),
+    # Table 2 prints MDD's Maze2D as 151.5 / 138.2 where Table 1 has 154.5 / 138.3
+    ("maze2d", "DV-17"): ("125.9", "150.8", "195.3", "157.33"), ("maze2d", "DV-25"): ("130.4", "153.5", "199.5", "161.13"),
+    ("maze2d", "MDD"): ("206.1", "151.5", "138.2", "166.3"),
+}
+TABLE1_COLUMNS = ["kitchen-mixed", "kitchen-partial", "kitchen avg", "antmaze-large-diverse", "antmaze-large-play",
+                  "antmaze-medium-diverse", "antmaze-medium-play", "antmaze avg", "maze2d-large", "maze2d-medium",
+                  "maze2d-umaze", "maze2d avg"]
+TABLE2_COLUMNS = {"kitchen": ["kitchen-mixed", "kitchen-partial", "kitchen avg"],
+                  "maze2d": ["maze2d-large", "maze2d-medium", "maze2d-umaze", "maze2d avg"]}
+
+
+def test_published_rows_are_the_papers():
     t1 = tables.build_table1([])
-    with resources.files("mdd.report").joinpath("data", "table1.csv").open() as f:
-        paper = list(csv.DictReader(f))
-    assert [r.method for r in t1.rows if r.source == "reported"] == [p["method"] for p in paper]
-    for rec in paper:
-        row = _row(t1, rec["method"], "reported")
-        for key, value in rec.items():
-            if key in ("method", "source"):
-                continue
-            cell = row.cells[tables._column(key)]
-            assert (cell is None) == (value.strip() == "")
-            if cell:
-                assert cell.text() == value.strip()
+    reported = [r.method for r in t1.rows if r.source == "reported"]
+    assert reported[:3] == ["BC", "SfBC", "DQL"] and reported[-2:] == ["DV", "MDD"] and len(reported) == 12
+    for method, values in PAPER_TABLE1.items():
+        row = _row(t1, method, "reported")
+        for column, value in zip(TABLE1_COLUMNS, values):
+            cell = row.cells[column]
+            assert (cell.text() if cell else None) == value, (method, column)
     t2 = tables.build_table2([])
-    assert _row(t2["kitchen"], "DV-6", "reported").cells["kitchen-mixed"].text() == "74.65"
-    assert _row(t2["maze2d"], "MDD", "reported").cells["maze2d-umaze"].text() == "138.2"  # Table 2's, not Table 1's
+    for (domain, method), values in PAPER_TABLE2.items():
+        row = _row(t2[domain], method, "reported")
+        for column, value in zip(TABLE2_COLUMNS[domain], values):
+            assert row.cells[column].text() == value, (domain, method, column)
 
 
 def test_measured_cells_reproduce_the_store(store):

@@ -164,3 +164,26 @@ def test_a_driver_stopped_by_sigterm_fails_its_running_trials_kills_their_runs_a
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
     assert [t.state.name for t in study.trials if "constraint" not in t.user_attrs].count("COMPLETE") == 1
+
+
+def test_kill_open_runs_ends_only_the_running_runs_under_the_parent(tmp_path, monkeypatch):
+    from mdd import tracking
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    c = tracking.client()
+    exp = tracking.experiment_id("kill-test")
+
+    def make(parent=None, done=False):
+        tags = {tracking.PARENT_TAG: parent} if parent else {}
+        run_id = c.create_run(exp, tags=tags).info.run_id
+        if done:
+            c.set_terminated(run_id, status="FINISHED")
+        return run_id
+
+    sweep, other = make(), make()
+    trial, finished_trial = make(sweep), make(sweep, done=True)
+    training, under_other = make(trial), make(other)
+    assert tracking.kill_open_runs(sweep) == 2  # the trial and its training run, at depth 1 and 2
+    status = {r: c.get_run(r).info.status for r in (sweep, other, trial, finished_trial, training, under_other)}
+    assert status == {sweep: "RUNNING", other: "RUNNING", trial: "KILLED", finished_trial: "FINISHED",
+                      training: "KILLED", under_other: "RUNNING"}

@@ -49,7 +49,7 @@ def _run_alone(spec_path: Path, work: Path) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _check_two_trials_in_one_worker_equal_each_alone(tmp_path, overrides, atol):
+def _check_two_trials_in_one_worker_equal_each_alone(tmp_path, overrides, atol, compiled=False):
     opts = options(tmp_path, 2, use_ray=True, workers=1, overrides=overrides)
     study = run_sweep(opts, ensure, echo=lambda _: None)
     trials = sorted((t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE), key=lambda t: t.number)
@@ -57,6 +57,9 @@ def _check_two_trials_in_one_worker_equal_each_alone(tmp_path, overrides, atol):
     works = [Path(t.user_attrs["work_dir"]) for t in trials]
     assert len(_pids(works[0]) | _pids(works[1])) == 1, "both trials ran in the one worker's process"
     for t, work in zip(trials, works):
+        for name in t.user_attrs["scores"]:  # the graphs ran (a silent fallback to eager would pass the rest)
+            assert json.loads((work / name / "seed0" / "run.json").read_text())["compiled"] is compiled
+            assert json.loads((work / name / "seed0" / "eval.json").read_text())["compiled"] is compiled
         alone = tmp_path / f"alone{t.number}"
         scores = _run_alone(work / SPEC_FILE, alone)
         for name, s in scores.items():
@@ -86,7 +89,7 @@ def test_two_compiled_trials_in_one_worker_equal_each_run_alone(tmp_path, monkey
     that take the weights as inputs); weights and scores agree with a fresh process to 1e-5."""
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     _check_two_trials_in_one_worker_equal_each_alone(
-        tmp_path, {"train.steps": 30, "train.compile": True, "plan.compile": True}, atol=1e-5)
+        tmp_path, {"train.steps": 30, "train.compile": True, "plan.compile": True}, atol=1e-5, compiled=True)
 
 
 def test_a_workers_warm_up_that_fails_still_leaves_a_worker(monkeypatch):

@@ -43,33 +43,41 @@ _loaded = False  # read by TanhGELU's forward while dynamo traces it: a plain gl
 
 
 @functools.lru_cache(maxsize=1)
-def cpu_flags() -> frozenset[str]:
-    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return frozenset(line.split(":", 1)[1].split())
-    except OSError:
-        pass
+def parse_cpu_flags(cpuinfo: str) -> frozenset[str]:
+    """The first processor's feature flags in a /proc/cpuinfo text (its "flags" line; x86 only)."""
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() == "flags":
+            return frozenset(value.split())
     return frozenset()
 
 
-def _has_avx512() -> bool:
-    return {"avx512f", "avx512bw", "avx512dq"} <= cpu_flags()
+@functools.lru_cache(maxsize=1)
+def cpu_flags() -> frozenset[str]:
+    """This CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
+    try:
+        return parse_cpu_flags(Path("/proc/cpuinfo").read_text())
+    except OSError:
+        return frozenset()
+
+
+def has_avx512(flags: frozenset[str] | None = None) -> bool:
+    return {"avx512f", "avx512bw", "avx512dq"} <= (cpu_flags() if flags is None else flags)
 
 
 def build_name() -> str:
     """The extension's name, by the vector units it is built for: a CPU without AVX-512 gets a
     build without those paths (most of the compile time), and a home directory shared by
     machines of both kinds keeps one of each."""
-    return "mdd_kernels" if _has_avx512() else "mdd_kernels_avx2"
+    return "mdd_kernels" if has_avx512() else "mdd_kernels_avx2"
 
 
-def worthwhile() -> bool:
-    """The kernels beat inductor's code with AVX-512, or AVX2 and FMA (the scalar fallback is for correctness)."""
-    flags = cpu_flags()
-    return platform.machine() in ("x86_64", "AMD64") and (_has_avx512() or {"avx2", "fma"} <= flags)
+def worthwhile(flags: frozenset[str] | None = None, machine: str | None = None) -> bool:
+    """The kernels beat inductor's code with AVX-512, or AVX2 and FMA (the scalar fallback is for
+    correctness): on this CPU, or on the given ``flags`` and ``machine`` (platform.machine())."""
+    flags = cpu_flags() if flags is None else flags
+    machine = platform.machine() if machine is None else machine
+    return machine in ("x86_64", "AMD64") and (has_avx512(flags) or {"avx2", "fma"} <= flags)
 
 
 @functools.lru_cache(maxsize=1)
@@ -151,7 +159,7 @@ def _build() -> None:
         with _builder_lock(directory) as exclusive:
             _clear_stale_build_lock(directory, any_age=exclusive)
             load(name=build_name(), sources=[str(p) for p in _SOURCES],
-                 extra_cflags=["-O3", "-fopenmp", f"-DMDD_WITH_AVX512={int(_has_avx512())}"],
+                 extra_cflags=["-O3", "-fopenmp", f"-DMDD_WITH_AVX512={int(has_avx512())}"],
                  extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
     _register_python_side()
 

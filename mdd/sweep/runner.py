@@ -270,6 +270,7 @@ def run_sweep(opts: SweepOptions, ensure_dataset: Callable, echo: Callable[[str]
     if opts.use_ray and not (opts.address or os.environ.get("RAY_ADDRESS")):
         _start_kernel_build(profile_cfg)
     cluster = RayCluster(opts.address, max(opts.workers * cpus, os.cpu_count() or 1), cpus) if opts.use_ray else None
+    _stop_on_sigterm()  # again: ray.init installs a C++ handler that aborts the driver on SIGTERM
     try:
         if cluster is not None:
             check_cluster(opts, cluster)
