@@ -37,13 +37,7 @@ def schedule_diagram(schedules: dict[str, Schedule | str], path: str | Path, tit
     if title:
         top.set_title(title)
     fig.tight_layout()
-    path = Path(path).with_suffix("")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    out = [path.with_suffix(".png"), path.with_suffix(".pdf")]
-    for p in out:
-        fig.savefig(p, dpi=130, metadata=_metadata(p))
-    plt.close(fig)
-    return out
+    return save(fig, path)
 
 
 def save(fig, path: str | Path) -> list[Path]:

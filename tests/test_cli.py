@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -118,11 +119,23 @@ def test_end_to_end_smoke(capsys, tmp_path):
     assert not (tmp_path / "rep").exists() and not (tmp_path / "l.jsonl").exists()
 
 
-def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path):
-    proc = subprocess.run([sys.executable, "-c", "from mdd.cli import train_main; raise SystemExit(train_main())",
-                           "maze2d-umaze", "--schedule", "0x31"], capture_output=True, text=True)
-    assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines()[-1].startswith("mdd-train: error: schedule jump 0 is below 1")
+@pytest.mark.parametrize("script, args, words", [
+    ("mdd-data", ["info", "{tmp}/nope.hdf5"], "dataset {tmp}/nope.hdf5 does not exist"),
+    ("mdd-train", ["maze2d-umaze", "--schedule", "0x31"], "schedule jump 0 is below 1"),
+    ("mdd-eval", ["{tmp}/norun"], "no checkpoint at {tmp}/norun"),
+    ("mdd-sweep", ["nodomain"], "unknown domain 'nodomain'"),
+    ("mdd-report", ["tables", "--ledger", "{tmp}/nope.jsonl", "--out", "{tmp}/rep"], "no results ledger at {tmp}/nope"),
+])
+def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path, script, args, words):
+    """The entry points pip installed beside this Python, run as a user runs them."""
+    path = Path(sys.executable).parent / script
+    assert path.is_file(), f"{script} is not installed beside {sys.executable}"
+    proc = subprocess.run([str(path), *(a.format(tmp=tmp_path) for a in args)], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=300)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]
+    assert lines[0].startswith(f"{script}: error: ") and words.format(tmp=tmp_path) in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing half-written
 
 
 @pytest.mark.slow

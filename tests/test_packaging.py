@@ -30,8 +30,9 @@ def test_a_non_editable_install_ships_its_search_spaces_and_runs_a_sweep(tmp_pat
     where = subprocess.run([sys.executable, "-c", "import mdd; print(mdd.__file__)"], cwd=work, env=env,
                            capture_output=True, text=True, check=True).stdout.strip()
     assert where.startswith(str(target)), where  # the installed copy, not the checkout
-    code = "import sys; from mdd.cli import sweep_main; sys.exit(sweep_main(sys.argv[1:]))"
-    out = subprocess.run([sys.executable, "-c", code, "maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze",
+    script = target / "bin" / "mdd-sweep"  # the console script the wheel installed
+    assert script.is_file(), sorted(p.name for p in (target / "bin").iterdir()) if (target / "bin").exists() else target
+    out = subprocess.run([str(script), "maze2d", "--profile", "smoke", "--tasks", "maze2d-umaze",
                           "--trials", "1", "--rungs", "1", "--no-ray", "--no-mlflow", "--out", str(work / "s")],
                          cwd=work, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]

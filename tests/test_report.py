@@ -1,11 +1,13 @@
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
 from mdd import tracking
 from mdd.cli import report_main
 from mdd.report import tables
+from mdd.schedule import Schedule
 
 from test_cli import one_line_error
 
@@ -253,15 +255,54 @@ def test_the_schedule_figure_falls_back_to_another_groups_best_where_the_dv_grou
     assert {"DV": "15x31", "best measured": "5x10,20x21"} in shown
 
 
-def test_score_figure_with_bootstrap_intervals(tmp_path):
+@pytest.fixture
+def drawn(monkeypatch):
+    """The figures the code under test saves, kept open for the test to read what they plot."""
+    from mdd import plots
+    from mdd.report import figures
+
+    figs = []
+
+    def keep(fig, path):
+        figs.append(fig)
+        return [Path(str(path) + ".png")]
+
+    monkeypatch.setattr(plots, "save", keep)
+    monkeypatch.setattr(figures, "save", keep)
+    yield figs
+    plots.plt.close("all")
+
+
+def test_score_figure_with_bootstrap_intervals(tmp_path, drawn):
     from mdd.report.figures import score_intervals
 
-    paths = score_intervals({"DV": {"a": [1.0, 2.0, 3.0], "b": [2.0, 2.0, 4.0]},
-                             "MDD": {"a": [3.0, 3.0, 3.0], "b": [1.0, 5.0]}}, tmp_path / "s", "test", reps=50)
-    assert [p.suffix for p in paths] == [".png", ".pdf"] and all(p.stat().st_size > 0 for p in paths)
+    score_intervals({"DV": {"a": [1.0, 2.0, 3.0], "b": [2.0, 2.0, 4.0]},
+                     "MDD": {"a": [3.0, 3.0, 3.0], "b": [1.0, 5.0]}}, tmp_path / "s", "test", reps=50)
+    (fig,) = drawn
+    mean_ax, iqm_ax = fig.axes
+    assert [t.get_text() for t in mean_ax.get_yticklabels()] == ["DV", "MDD"]
+    # DV: 6 episodes; MDD: 2 per task (its smallest task's); the IQM of 1,2,2,2,3,4 is 2.25, of 1,3,3,5 is 3
+    for ax, expected in ((mean_ax, [14 / 6, 3.0]), (iqm_ax, [2.25, 3.0])):
+        points = [line.get_xdata()[0] for line in ax.lines]
+        assert points == pytest.approx(expected)
+        for bar, x in zip(ax.patches, points):  # each interval holds its point estimate
+            assert bar.get_x() - 1e-9 <= x <= bar.get_x() + bar.get_width() + 1e-9
 
 
-def test_sweep_figures_from_an_optuna_study(tmp_path):
+def test_schedule_figure_draws_each_schedules_offsets_and_jumps(tmp_path, drawn):
+    from mdd.plots import schedule_diagram
+
+    schedules = {"DV": Schedule.parse("15x31"), "MDD": Schedule.parse("5x10,20x21")}
+    schedule_diagram(schedules, tmp_path / "s")
+    (fig,) = drawn
+    top, bottom = fig.axes
+    for row, (points, s) in enumerate(zip(top.collections, schedules.values())):
+        xy = points.get_offsets()
+        assert list(xy[:, 0]) == list(s.offsets) and set(xy[:, 1]) == {row}
+    assert [list(line.get_ydata()) for line in bottom.lines] == [list(s.jumps) for s in schedules.values()]
+
+
+def test_sweep_figures_from_an_optuna_study(tmp_path, drawn):
     import optuna
 
     from mdd.report.figures import sweep_figures
@@ -269,7 +310,29 @@ def test_sweep_figures_from_an_optuna_study(tmp_path):
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.RandomSampler(seed=0))
     study.optimize(lambda t: t.suggest_float("x", 0, 1) + t.suggest_int("k", 1, 5), n_trials=6)
     names = {p.name for p in sweep_figures(study, tmp_path / "sweep")}
-    assert {"sweep-history.png", "sweep-importances.pdf"} <= names
+    assert names == {"sweep-history.png", "sweep-importances.png"}
+    history = drawn[0].axes[0]
+    plotted = [list(c.get_offsets()[:, 1]) for c in history.collections]
+    assert [t.value for t in study.trials] in plotted  # every trial's objective, in order
+
+
+def test_learning_figure_plots_each_series_points_and_bc(tmp_path, drawn):
+    from mdd.report import figures, learning
+
+    def rec(run, steps, mean, seed, method="mdd"):
+        r = _record(run, mean)
+        r.update(id=f"{run}@{steps}", steps=steps, planned_steps=5000, seed=seed, method=method)
+        return r
+
+    ms = tables.measurements([rec("b", 2000, 20.0, 1), rec("b", 5000, 30.0, 1), rec("c", 2000, 24.0, 2),
+                              rec("c", 5000, 34.0, 2), rec("bc", 5000, 41.0, 0, "bc")], finished_only=False)
+    figures.learning_figure(learning.curves(ms)["maze2d-umaze"], tmp_path / "l")
+    (fig,) = drawn
+    ax = fig.axes[0]
+    series = [line for line in ax.lines if line.get_marker() == "o"]
+    # each record's episodes score mean and mean + 2: b and c pooled are 23 at 2000 and 33 at 5000
+    assert [(list(line.get_xdata()), list(line.get_ydata())) for line in series] == [([2000, 5000], [23.0, 33.0])]
+    assert [line.get_ydata()[0] for line in ax.lines if line.get_linestyle() == "--"] == [42.0]
 
 
 def test_bad_input_is_one_line(tmp_path, monkeypatch, capsys):
