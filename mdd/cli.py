@@ -411,7 +411,15 @@ def sweep_main(argv: list[str] | None = None) -> int:
             return DatasetRef.of(task, ds, source, size)
 
         start = time.perf_counter()
-        study = run_sweep(opts, ensure_dataset, echo=lambda line: print(line, flush=True))
+        fresh = not args.resume and not out.exists()
+        try:
+            study = run_sweep(opts, ensure_dataset, echo=lambda line: print(line, flush=True))
+        except MddError:
+            if fresh and not any(p.is_dir() for p in (out / "trials").glob("*")):
+                import shutil
+
+                shutil.rmtree(out, ignore_errors=True)  # refused before any trial: leave nothing behind
+            raise
         wall = time.perf_counter() - start
         from mdd.sweep.results import trial_seconds
 
@@ -529,7 +537,8 @@ def report_main(argv: list[str] | None = None) -> int:
         request = ablations.request_from_args(args)
         todo = request.missing(ablations.measured(args.ledger))
         for run in todo:
-            print(f"missing: {run.name} ({request.profile})")
+            data = request.data(run.task)
+            print(f"missing: {run.name} ({request.profile}" + (f", on {data}" if data != "generated" else "") + ")")
         if args.dry_run or not todo:
             print(f"{len(todo)} runs missing" if todo else "the tables have every run asked for")
             return 0

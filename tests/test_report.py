@@ -753,3 +753,31 @@ def test_an_average_cell_counts_the_seeds_measured_on_every_task():
     t.averages()
     avg = row.cells["maze2d avg"]
     assert avg.seeds == 2 and avg.seed_ids == (1, 2) and "2 seeds)" in avg.text()  # seeds 1 and 2 only
+
+
+def test_ablations_on_a_users_dataset_count_only_runs_on_that_file(tmp_path, capsys, monkeypatch):
+    """--dataset FILE asks for runs on that file: one on the generated data does not count, one on
+    the file does, and the dry run says which data each missing run needs."""
+    from mdd import accel, provenance
+
+    monkeypatch.setattr(provenance, "RECIPE", 2)
+    monkeypatch.setattr(accel, "cpu_has_bf16_units", lambda: True)
+    book = tmp_path / "runs.jsonl"
+    generated = _record("a", 50.0, schedule="17x31", precision="bf16")
+    users = {**_record("b", 50.0, schedule="25x31", precision="bf16", dataset="my-umaze.hdf5"),
+             "data_generator": "user"}
+    book.write_text("".join(json.dumps(r) + "\n" for r in (generated, users)))
+    args = ["ablations", "--domain", "maze2d", "--tasks", "maze2d-umaze", "--ledger", str(book), "--dry-run",
+            "--set", "train.steps=100", "--episodes", "2"]
+    assert report_main(args) == 0
+    assert "missing: maze2d-umaze 17x31" not in capsys.readouterr().out  # the generated data's run counts
+    data = tmp_path / "my-umaze.hdf5"
+    assert report_main([*args, "--dataset", str(data)]) == 0
+    out = capsys.readouterr().out
+    assert "missing: maze2d-umaze 17x31 seed 0 (cpu, on user:my-umaze.hdf5)" in out
+    assert "missing: maze2d-umaze 15x31 seed 0 (cpu, on user:my-umaze.hdf5)" in out
+    assert "missing: maze2d-umaze 25x31" not in out and "2 runs missing" in out
+    from test_cli import one_line_error
+
+    err = one_line_error(capsys, report_main([*args, "--dataset", "maze2d-large=x.hdf5"]))
+    assert "'maze2d-large' is not one of this command's tasks" in err

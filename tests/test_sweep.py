@@ -120,12 +120,20 @@ def test_a_failing_trial_is_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch
     (["maze2d", "--trials", "0"], "--trials, --workers and --seeds must be >= 1"),
     (["maze2d", "--episodes", "0"], "--episodes 0 must be >= 1"),
     (["maze2d", "--rungs", "0"], "--rungs 0 must be >= 1"),
+    (["maze2d", "--tasks", "maze2d-umaze", "--dataset", "{tmp}/nope.hdf5"], "dataset {tmp}/nope.hdf5 does not exist"),
+    (["maze2d", "--tasks", "maze2d-umaze", "--dataset", "{tmp}/junk.hdf5"], "junk.hdf5"),
+    (["maze2d", "--tasks", "maze2d-umaze,maze2d-large", "--dataset", "x.hdf5"], "with 2 tasks say which"),
+    (["maze2d", "--dataset", "maze2d-huge=x.hdf5"], "'maze2d-huge' is not one of this command's tasks"),
+    (["maze2d", "--tasks", "maze2d-umaze", "--dataset", "maze2d-umaze=a.hdf5", "--dataset", "maze2d-umaze=b.hdf5"],
+     "task maze2d-umaze given twice"),
 ])
 def test_bad_sweep_input_is_one_line_and_exit_2(capsys, tmp_path, args, words):
     domain, *rest = args
+    (tmp_path / "junk.hdf5").write_text("not HDF5")
+    rest = [a.format(tmp=tmp_path) for a in rest]
     code = sweep_main([domain, *SMALL, *rest, "--no-ray", "--out", str(tmp_path / "s")])
     err = capsys.readouterr().err.strip()
-    assert code == 2 and len(err.splitlines()) == 1 and words in err
+    assert code == 2 and len(err.splitlines()) == 1 and words.format(tmp=tmp_path) in err, err
     assert not (tmp_path / "s").exists()
 
 
