@@ -157,3 +157,28 @@ def test_nine_evaluations_in_one_process_stay_compiled(freeze):
     finally:
         dynamo_log.removeHandler(records)
     assert not [m for m in records.messages if "recompile_limit" in m]
+
+
+def test_a_planner_works_in_normalized_units_and_answers_in_state_units():
+    """With a normalizer that is not the identity: the plan starts at the normalized observation,
+    the critic ranks normalized plans, the first target comes back in state units, and the inverse
+    dynamics is conditioned on both states normalized (maze xy rebased on the current state)."""
+    agent = smoke_agent()
+    agent.critic = NextStateCritic()
+    mean, std = torch.tensor([1.0, -2.0, 3.0]), torch.tensor([2.0, 0.5, 4.0])
+    planner = MCSSPlanner(agent, Normalizer(mean, std, -1.0, 0.0), rebase_dims=(0, 1), seed=0)
+    obs = torch.randn(4, 3) * std + mean
+    chosen, values = planner.plan(obs)
+    torch.testing.assert_close(chosen[:, 0], (obs - mean) / std)
+    torch.testing.assert_close(chosen[:, 1, 0], values.max(dim=1).values)
+    planner.generator.manual_seed(0)
+    target = planner.first_target(obs)
+    torch.testing.assert_close(target, chosen[:, 1] * std + mean)
+    seen = []
+    sample = planner.agent.action_process.sample
+    planner.agent.action_process.sample = lambda net, cond, *a: (seen.append(cond), sample(net, cond, *a))[1]
+    planner.actions_toward(obs, target)
+    (cond,) = seen
+    expected_now = torch.cat([torch.zeros(4, 2), ((obs - mean) / std)[:, 2:]], dim=1)
+    expected_next = torch.cat([(target - obs)[:, :2] / std[:2], ((target - mean) / std)[:, 2:]], dim=1)
+    torch.testing.assert_close(cond, torch.cat([expected_now, expected_next], dim=1))
