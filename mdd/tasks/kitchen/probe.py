@@ -4,6 +4,7 @@
     python -m mdd.tasks.kitchen.probe oracle RUN --episodes 20 [--mlp-steps 5000]
     python -m mdd.tasks.kitchen.probe invdyn RUN --heldout FILE [--bc BC_RUN] [--mlp-steps 5000]
     python -m mdd.tasks.kitchen.probe zscores RUN --episodes 20
+    python -m mdd.tasks.kitchen.probe pick RUN --candidates 50 --pick random
 
 - ``demonstrator``: the noise-free scripted demonstrator in the evaluation's loop (the protocol's ceiling);
 - ``oracle``: the run's inverse dynamics acting toward the state the demonstrator reaches K_1 steps
@@ -12,7 +13,9 @@
 - ``invdyn``: action errors on held-out demonstrations: the run's inverse dynamics (sampled, as it
   acts), the MLP's and BC's, beside the action variance, per action dimension too;
 - ``zscores``: the planner's evaluation with every observation it met recorded: each planned
-  dimension's std in the data and the largest |z| the normalizer gave it.
+  dimension's std in the data and the largest |z| the normalizer gave it;
+- ``pick``: the planner's closed loop with ``--candidates`` plans per decision, the critic's pick or
+  (``--pick random``) a uniformly random one: what MCSS's selection adds.
 
 Each prints one JSON object (``--out FILE`` also writes it).
 """
@@ -193,10 +196,22 @@ def zscores(run_dir: Path, episodes: int, seed: int, num_envs: int) -> dict:
             "share_of_steps_with_z_over_5": round(float((z.max(1) > 5).mean()), 4)}
 
 
+def pick(run_dir: Path, episodes: int, seed: int, num_envs: int, candidates: int, how: str) -> dict:
+    planner, state, task = _run_parts(run_dir, {"plan.candidates": candidates})
+    if how == "random":
+        draws = torch.Generator().manual_seed(seed)
+        # every candidate an independent uniform value: the argmax is a uniformly random candidate
+        planner.critic = lambda plans: torch.rand(plans.shape[0], generator=draws)
+    score = _scores(task, planner, episodes, seed, num_envs)
+    planner.close()
+    return {"probe": "pick", "run": str(run_dir), "task": task.name, "candidates": candidates, "pick": how,
+            "step": int(state["step"]), **score}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mdd.tasks.kitchen.probe", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="probe", required=True)
-    for name in ("demonstrator", "oracle", "invdyn", "zscores"):
+    for name in ("demonstrator", "oracle", "invdyn", "zscores", "pick"):
         q = sub.add_parser(name)
         if name == "demonstrator":
             q.add_argument("--task", default="kitchen-partial")
@@ -212,9 +227,14 @@ def main(argv: list[str] | None = None) -> int:
         if name in ("oracle", "invdyn"):
             q.add_argument("--mlp-steps", type=int, default=0, help="also a plain MLP inverse dynamics, trained this long")
             q.add_argument("--mlp-batch", type=int, default=256)
+        if name == "pick":
+            q.add_argument("--candidates", type=int, default=16, help="plans sampled per decision")
+            q.add_argument("--pick", choices=("critic", "random"), default="critic",
+                           help="which candidate acts: the critic's best, or a random one")
+        q.add_argument("--threads", type=int, default=2, help="torch threads")
         q.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     try:
         if args.probe == "demonstrator":
             result = demonstrator(get_task(args.task), args.episodes, args.seed, args.num_envs)
@@ -222,6 +242,10 @@ def main(argv: list[str] | None = None) -> int:
             result = oracle(args.run_dir, args.episodes, args.seed, args.num_envs, args.mlp_steps, args.mlp_batch)
         elif args.probe == "invdyn":
             result = invdyn_errors(args.run_dir, args.heldout, args.bc, args.mlp_steps, args.mlp_batch)
+        elif args.probe == "pick":
+            if args.candidates < 1:
+                raise MddError(f"--candidates {args.candidates}: at least 1")
+            result = pick(args.run_dir, args.episodes, args.seed, args.num_envs, args.candidates, args.pick)
         else:
             result = zscores(args.run_dir, args.episodes, args.seed, args.num_envs)
     except MddError as exc:
