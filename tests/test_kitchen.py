@@ -183,3 +183,33 @@ def test_the_demonstrator_in_the_evaluation_loop_completes_the_targets():
     scores = get_task("kitchen-partial").run_episodes(DemonstratorPolicy(TARGETS), 2, seed=0, num_envs=2,
                                                       progress=False)
     assert list(scores) == [4.0, 4.0]
+
+
+@pytest.mark.slow
+def test_oracle_plans_through_a_fitted_inverse_dynamics_complete_targets():
+    """The action path end to end (reports/kitchen.md, 1b): the generator's (s_t, s_{t+4}) -> a_t pairs,
+    the state view, the inverse dynamics' features and the evaluation loop. A regression inverse
+    dynamics fitted on generated demos, acting toward the demonstrator's state 4 steps ahead, must
+    complete targets; misaligned pairs, a wrong state view or wrong features leave it near 0. Measured
+    (AMD EPYC Zen 5): 2-3 targets in every episode (100 demos, 3,000 steps, 10 episodes); with the
+    pairs' second state 3 steps late, 0 in every episode."""
+    from mdd.data.windows import WindowDataset, inverse_dynamics_features
+    from mdd.tasks.kitchen.oracle import OraclePlanPolicy
+    from mdd.tasks.kitchen.probe import train_mlp_invdyn
+
+    task = get_task("kitchen-partial")
+    dims = list(task.state_dims())
+    data = task.generate_dataset(100, seed=0, progress=False).with_state(tuple(dims))
+    windows = WindowDataset(data, task.dv_schedule, task.value, task.rebase_dims)
+    torch.set_num_threads(1)
+    net = train_mlp_invdyn(windows, task.act_dim, steps=3000, batch=256)
+
+    @torch.no_grad()
+    def act_toward(obs, target):
+        s = torch.as_tensor(obs, dtype=torch.float32)[:, dims]
+        t = torch.as_tensor(target, dtype=torch.float32)[:, dims]
+        return net(inverse_dynamics_features(s, t, windows.mean, windows.std, task.rebase_dims)).numpy()
+
+    done = task.run_episodes(OraclePlanPolicy(act_toward, task.dv_schedule.first_jump, TARGETS), 10, seed=0,
+                             num_envs=10, progress=False)
+    assert done.mean() >= 1.0, list(done)
