@@ -10,7 +10,7 @@ from mdd.config import resolve
 from mdd.errors import ConfigError
 from conftest import MACHINE_SKIP
 
-WRAPPED_TORCH = ("2.13.", "2.14.")  # the torch versions whose inductor cpu_gemm is tested to wrap
+WRAPPED_TORCH = ("2.13.", "2.14.", "2.15.", "2.16.")  # the torch versions whose inductor cpu_gemm is tested to wrap
 
 
 @pytest.fixture
