@@ -5,7 +5,7 @@
 A 2-trial smoke sweep (tracked in a fresh local MLflow store) prints its dashboard line at its end;
 the check serves the store with the command that line gives, opens the page it names in a real
 headless Chromium (Debian's /usr/bin/chromium, driven by Playwright), and passes when:
-- the page is MLflow's model-training view, not its GenAI onboarding ("Send your first trace");
+- the page is MLflow's model-training view (its sidebar), not its GenAI view or onboarding;
 - the sweep's run is listed, named with its best schedule and score;
 - expanding it lists every trial of the study, each named with the score the study holds for it.
 It writes a screenshot of the expanded page (``--out``). Exit 1 names the first check that fails.
@@ -108,8 +108,12 @@ def run(args) -> None:
                 raise CheckFailed(f"no run named 'sweep maze2d: best ...' on {page} (screenshot in {args.out})")
             text = tab.inner_text("body")
             check("Send your first trace" not in text, "the page is not MLflow's GenAI onboarding")
-            training = tab.locator("text=Model training").first
-            check(training.count() == 1, "the page is MLflow's model-training view")
+            # Both views show the GenAI / Model training toggle and list the runs; the sidebar tells
+            # them apart (GenAI's: Overview, Traces, Judges, Prompts...; model training's: Runs,
+            # Models, Traces, Model registry).
+            genai = [item for item in ("Judges", "Prompts", "Agent versions") if item in text]
+            check(not genai and "Model registry" in text,
+                  f"the page is MLflow's model-training view (GenAI sidebar items found: {genai or 'none'})")
             name = sweep_row.inner_text()
             best = max(trials, key=lambda t: t.value)
             check(f"{best.user_attrs['schedule']} {best.value:.1f}" in name,
