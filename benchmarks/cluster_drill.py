@@ -187,10 +187,14 @@ class Drill:
         data = self.root / f"worker{n}-data"  # the node's own disk
         data.mkdir()
         ports = " ".join(self._agent_ports())
-        hidden = [self.driver] + ([] if shared else [self.shared])
+        # Ray's temporary folder too: a machine of its own keeps its own sockets and session files (in
+        # the head's folder, Ray 2.52's driver joined the last-started node's raylet, whose loss then
+        # took every actor the driver owned)
+        hidden = [self.driver, self.root / "ray"] + ([] if shared else [self.shared])
         mounts = " && ".join(f"mount -t tmpfs drill-hidden {d} && test -z \"$(ls -A {d})\"" for d in hidden)
+        # Each node its own loopback address, as each machine of a cluster has its own.
         script = (f"mount --make-rprivate / && {mounts} && cd / && "
-                  f"exec {BIN / 'ray'} start --address {address} --node-ip-address 127.0.0.1 --num-cpus 1 "
+                  f"exec {BIN / 'ray'} start --address {address} --node-ip-address 127.0.0.{n + 1} --num-cpus 1 "
                   f"--disable-usage-stats --block {ports}")
         proc = subprocess.Popen(["unshare", "-m", "bash", "-c", script],
                                 env={**self.env, "MDD_DATA_DIR": str(data)}, stdout=self.log(f"ray-worker{n}"),

@@ -119,3 +119,38 @@ def test_a_worker_warms_up_the_mlflow_store_its_trials_log_to(tmp_path, monkeypa
     monkeypatch.setattr(tracking, "_READY", set())
     TrialWorker(cpu_kernels=False, track=True)
     assert uri in tracking._READY and (tmp_path / "mlflow.db").exists()
+
+
+def test_the_report_mailbox_hands_out_a_report_until_it_is_answered():
+    """A reply lost on its way to the driver (Ray 2.52 fails calls in flight when another node dies) costs
+    no report: ``take`` hands out every unanswered report again, and only ``decide`` retires it."""
+    import asyncio
+
+    from mdd.sweep.workers import ReportMailbox
+
+    async def scenario():
+        box = ReportMailbox()
+        waiting = asyncio.ensure_future(box.report_values(7, {100: 1.5}))
+        first = await box.take(timeout=1.0)
+        again = await box.take(timeout=0.05)  # the driver never saw the first reply: asks again
+        box.decide(first[0][0], True)
+        after = await box.take(timeout=0.05)
+        return first, again, await waiting, after
+
+    first, again, answer, after = asyncio.run(scenario())
+    assert first == again == [(0, 7, {100: 1.5})]
+    assert answer is True and after == []
+
+
+def test_the_driver_tells_the_study_each_report_once(monkeypatch):
+    from mdd.sweep.workers import RayExecutor
+
+    told, decided = [], []
+    executor = RayExecutor.__new__(RayExecutor)
+    executor.answered = set()
+    executor.local_reporter = type("R", (), {"report_values": lambda self, n, v: told.append((n, v)) or False})()
+    executor.reporter = type("M", (), {"decide": type("D", (), {"remote": lambda self, k, p: decided.append(k)})()})()
+    executor.echo = print
+    executor._answer([(0, 7, {100: 1.5})])
+    executor._answer([(0, 7, {100: 1.5}), (1, 8, {100: 2.0})])  # the first handed out again
+    assert told == [(7, {100: 1.5}), (8, {100: 2.0})] and decided == [0, 1]

@@ -197,6 +197,14 @@ def trial_device(cfg, cluster: RayCluster | None) -> tuple[str, float]:
     return spec, 0.0
 
 
+def _head_node(ray) -> str | None:
+    """The id of the cluster's head node (the one with Ray's head resource), if Ray names one."""
+    for n in ray.nodes():
+        if n.get("Alive") and "node:__internal_head__" in n.get("Resources", {}):
+            return n["NodeID"]
+    return None
+
+
 class RayExecutor:
     """Trials on long-lived Ray actors, one per worker slot, each serving trial after trial.
 
@@ -222,10 +230,13 @@ class RayExecutor:
         self.slots = len(workers)  # workers alive or restartable; one never placed is given up
         self.pings: dict[int, tuple[Any, float]] = {}  # id(worker) -> (its ping, when asked): placed yet?
         self.local_reporter = reporter  # the driver's: it alone talks to the study's storage
-        node = ray.get_runtime_context().get_node_id()
+        # On the head node: its loss ends the cluster anyway. Not simply the driver's node: Ray 2.52 may
+        # attach a driver to another node's raylet on the same machine, whose loss then took the mailbox.
+        node = _head_node(ray) or ray.get_runtime_context().get_node_id()
         self.reporter = ray.remote(num_cpus=0, max_concurrency=1000)(ReportMailbox).options(
             scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False)).remote()
         self.mail = self.reporter.take.remote()
+        self.answered: set[int] = set()  # the mailbox keys of reports already told to the study
         self.idle = list(workers)  # start_workers' actors
         self.prewarms: list = []  # mdd.sweep.prewarm's results, told once all are in
         self.barrier: list = []  # those that every worker's first trial waits for
@@ -298,7 +309,7 @@ class RayExecutor:
                 self.prewarms = []
         done, _ = self.ray.wait([*self.refs, self.mail], num_returns=1, timeout=5.0)
         if self.mail in done:
-            self._answer(self.ray.get(self.mail))
+            self._answer(self._take())
             self.mail = self.reporter.take.remote()
         out = self._unplaced()
         for ref in (r for r in done if r in self.refs):
@@ -336,9 +347,26 @@ class RayExecutor:
             self.slots -= 1
         return WorkerLost(f"node {unfit.node} cannot serve this sweep: {unfit.why}")
 
+    def _take(self) -> list:
+        """The mailbox's waiting reports. Ray 2.52 fails a call in flight to a live actor with
+        ActorUnavailableError when another node dies: the call is made again (the mailbox hands out
+        every unanswered report until it is answered, so none is lost with a reply)."""
+        from ray.exceptions import ActorUnavailableError, RayActorError
+
+        try:
+            return self.ray.get(self.mail)
+        except ActorUnavailableError:
+            return []
+        except RayActorError as exc:
+            raise MddError(f"the sweep's report mailbox on the head node was lost ({exc.__class__.__name__}): "
+                           "restart the cluster's head, then --resume") from None
+
     def _answer(self, requests: list) -> None:
         """The trials' intermediate reports, told to the study here; each trial hears whether to stop."""
         for key, number, values in requests:
+            if key in self.answered:  # handed out again before its answer arrived
+                continue
+            self.answered.add(key)
             try:
                 prune = bool(self.local_reporter.report_values(number, values))
             except Exception as exc:  # noqa: BLE001 (a report the study refuses stops nothing)
@@ -434,18 +462,20 @@ class ReportMailbox:
             return await answer
         finally:
             self.answers.pop(key, None)
+            self.pending = [p for p in self.pending if p[0] != key]
 
     async def take(self, timeout: float = 30.0) -> list:
-        """The reports waiting for an answer (after at most ``timeout`` s, possibly none)."""
+        """Every report still waiting for its answer (after at most ``timeout`` s, possibly none). A report
+        stays here until it is answered, so a reply lost on its way to the driver costs nothing."""
         try:
             await self.asyncio.wait_for(self.arrived.wait(), timeout)
         except self.asyncio.TimeoutError:
             pass
         self.arrived.clear()
-        out, self.pending = self.pending, []
-        return out
+        return list(self.pending)
 
     def decide(self, key: int, prune: bool) -> None:
+        self.pending = [p for p in self.pending if p[0] != key]
         if key in self.answers and not self.answers[key].done():
             self.answers[key].set_result(prune)
 
