@@ -360,7 +360,7 @@ def test_the_paired_pruner_stops_a_trial_worse_episode_by_episode_not_one_within
                 answered.append((key, prune))
 
     ex = object.__new__(RayExecutor)
-    ex.local_reporter, ex.reporter, ex.echo = local, Mailbox, print
+    ex.local_reporter, ex.reporter, ex.echo, ex.answered = local, Mailbox, print, set()
     ex._answer([(7, other.number, episode_steps(0, {k: [v - 15.0 for v in vs] for k, vs in best_scores.items()}))])
     assert answered == [(7, True)]
     assert set(episode_steps(1, best_scores)) == {100_000 + i * 10_000 + k for i in (0, 1) for k in range(5)}
