@@ -198,11 +198,13 @@ def zscores(run_dir: Path, episodes: int, seed: int, num_envs: int) -> dict:
 
 def pick(run_dir: Path, episodes: int, seed: int, num_envs: int, candidates: int, how: str) -> dict:
     planner, state, task = _run_parts(run_dir, {"plan.candidates": candidates})
+    critic = planner.critic
     if how == "random":
         draws = torch.Generator().manual_seed(seed)
         # every candidate an independent uniform value: the argmax is a uniformly random candidate
         planner.critic = lambda plans: torch.rand(plans.shape[0], generator=draws)
     score = _scores(task, planner, episodes, seed, num_envs)
+    planner.critic = critic
     planner.close()
     return {"probe": "pick", "run": str(run_dir), "task": task.name, "candidates": candidates, "pick": how,
             "step": int(state["step"]), **score}
