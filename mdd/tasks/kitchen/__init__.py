@@ -191,7 +191,7 @@ _COMMON = dict(
     profile_overrides={
         "paper": {"plan.candidates": 150},
         # 30,000 steps: where DV's 4x31 learns kitchen-partial at the cpu networks (0.0 at 10,000
-        # steps, 18.8 at 20,000, 67.5 at 30,000 and at 50,000 against BC's 70; reports/kitchen.md)
+        # steps, 18.8 at 20,000, 67.5 at 30,000 and at 50,000; BC 59.6; reports/kitchen.md)
         "cpu": {"data.size": 200, "train.steps": 30000},
         "smoke": {"data.size": 4},
     },
