@@ -203,9 +203,11 @@ def pick(run_dir: Path, episodes: int, seed: int, num_envs: int, candidates: int
         draws = torch.Generator().manual_seed(seed)
         # every candidate an independent uniform value: the argmax is a uniformly random candidate
         planner.critic = lambda plans: torch.rand(plans.shape[0], generator=draws)
-    score = _scores(task, planner, episodes, seed, num_envs)
-    planner.critic = critic
-    planner.close()
+    try:
+        score = _scores(task, planner, episodes, seed, num_envs)
+    finally:
+        planner.critic = critic  # close() reads the compiled networks
+        planner.close()
     return {"probe": "pick", "run": str(run_dir), "task": task.name, "candidates": candidates, "pick": how,
             "step": int(state["step"]), **score}
 
