@@ -124,22 +124,23 @@ class Drill:
         as_pg = ["runuser", "-u", "postgres", "--"]
         subprocess.run(as_pg + [str(pg / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"],
                        check=True, capture_output=True)
-        subprocess.run(as_pg + [str(pg / "pg_ctl"), "-D", str(data), "-l", str(data / "server.log"), "-w", "-o",
-                                f"-p {port} -k {data} -c listen_addresses=127.0.0.1", "start"],
-                       check=True, capture_output=True)
+        self.pg_start = as_pg + [str(pg / "pg_ctl"), "-D", str(data), "-l", str(data / "server.log"), "-w", "-o",
+                                 f"-p {port} -k {data} -c listen_addresses=127.0.0.1 -c max_connections=300", "start"]
+        subprocess.run(self.pg_start, check=True, capture_output=True)
         self.pg_stop = as_pg + [str(pg / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]
         for db in ("optuna", "mlflow"):
             subprocess.run(as_pg + [str(pg / "createdb"), "-h", "127.0.0.1", "-p", str(port), db], check=True)
         return f"postgresql+psycopg://postgres@127.0.0.1:{port}"  # psycopg 3, whatever SQLAlchemy defaults to
 
-    def mlflow_server(self, pg: str) -> str:
-        port = free_port()
+    def mlflow_server(self, pg: str, port: int | None = None, workers: int = 1) -> str:
+        port = port or free_port()
         proc = subprocess.Popen([str(BIN / "mlflow"), "server", "--backend-store-uri", f"{pg}/mlflow",
                                  "--artifacts-destination", str(self.root / "mlartifacts"), "--serve-artifacts",
-                                 "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
+                                 "--host", "127.0.0.1", "--port", str(port), "--workers", str(workers)],
                                 env=self.env, stdout=self.log("mlflow"), stderr=subprocess.STDOUT,
                                 start_new_session=True)
         self.procs.append(proc)
+        self.mlflow_proc = proc
         url = f"http://127.0.0.1:{port}"
 
         def healthy():
@@ -155,13 +156,13 @@ class Drill:
         wait_for("mlflow server", healthy, 120)
         return url
 
-    def ray_head(self) -> str:
+    def ray_head(self, num_cpus: int = 1, env: dict | None = None) -> str:
         """The head node, blocking in a session of its own: teardown stops that session, no other Ray."""
         port = free_port()
         proc = subprocess.Popen([str(BIN / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port",
-                                 str(port), "--num-cpus", "1", "--include-dashboard", "false", "--disable-usage-stats",
-                                 "--block", *self._agent_ports()],
-                                env={**self.env, "MDD_DATA_DIR": str(self.driver / "data")},
+                                 str(port), "--num-cpus", str(num_cpus), "--include-dashboard", "false",
+                                 "--disable-usage-stats", "--block", *self._agent_ports()],
+                                env={**self.env, "MDD_DATA_DIR": str(self.driver / "data"), **(env or {})},
                                 stdout=self.log("ray-head"), stderr=subprocess.STDOUT, start_new_session=True)
         self.procs.append(proc)
         address = f"127.0.0.1:{port}"
