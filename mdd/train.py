@@ -309,11 +309,15 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
         mlflow_run_id = tracker.run_id
         info["mlflow_run_id"] = mlflow_run_id
         _write_json(run_dir / RUN_FILE, info)
-        if state is None:
-            tracker.metrics(trainer.parameter_counts(), step=0)
-        # A retried run resumes at its checkpoint, but the attempt that died may have logged steps
-        # after it: those steps are computed again (the same numbers) and not logged twice.
-        logged = tracker.last_step("lr") if state is not None else -1
+        # A retried run resumes at its checkpoint (or, dead before its first one, starts again in the
+        # run it opened), but the attempt that died may have logged steps after it: those steps are
+        # computed again (the same numbers) and not logged twice.
+        reopened = state is not None or (mlflow_run_id is not None and tracker.run_id == mlflow_run_id)
+        logged = tracker.last_step("lr") if reopened else -1
+        if state is None and logged < 0:
+            counts = trainer.parameter_counts()
+            if not reopened or tracker.last_step(next(iter(counts))) < 0:
+                tracker.metrics(counts, step=0)
         bar = tqdm(total=total, initial=trainer.step, desc=f"train {task.name} {label}",
                    disable=not progress, mininterval=1.0)
         sums: dict[str, torch.Tensor] = {}

@@ -175,3 +175,36 @@ def test_one_backward_of_the_summed_losses_is_three_separate_updates(umaze_datas
         size = change_separate.norm()
         assert size > 0, f"{net}: the separate updates moved nothing"
         assert (change_merged - change_separate).norm() <= 0.02 * size, f"{net}: the merged update differs"
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_again_in_its_run_logging_no_step_twice(
+        tmp_path, umaze_dataset_path, monkeypatch):
+    from mdd import tracking
+    from mdd.train import Trainer
+
+    task = get_task("maze2d-umaze")
+    ds = storage.load(umaze_dataset_path)
+    schedule = Schedule.parse("2x10,4x21")
+    cfg = lambda: resolve("smoke", overrides={"train.steps": 8, "train.checkpoint_every": 100, "train.log_every": 2})
+    run_dir, experiment = tmp_path / "run", f"killed-{tmp_path.name}"
+    real_step = Trainer.train_step
+
+    def dies_at_step_5(self):
+        if self.step == 5:
+            raise KeyboardInterrupt  # a SIGTERM'd worker; a SIGKILLed one leaves the same files
+        return real_step(self)
+
+    monkeypatch.setattr(Trainer, "train_step", dies_at_step_5)
+    with pytest.raises(KeyboardInterrupt):
+        train(task, schedule, cfg(), ds, run_dir, progress=False, experiment=experiment)
+    assert not (run_dir / checkpoint.NAME).exists()
+    monkeypatch.setattr(Trainer, "train_step", real_step)
+    result = train(task, schedule, cfg(), ds, run_dir, progress=False, experiment=experiment)
+
+    client = tracking.client()
+    runs = client.search_runs([tracking.experiment_id(experiment)])
+    assert [r.info.run_id for r in runs] == [result.mlflow_run_id]
+    for key in ("lr", "loss/planner", "params/planner"):
+        steps = [m.step for m in client.get_metric_history(result.mlflow_run_id, key)]
+        assert len(steps) == len(set(steps)), (key, steps)
+    assert sorted(m.step for m in client.get_metric_history(result.mlflow_run_id, "lr")) == [2, 4, 6, 8]
