@@ -68,6 +68,11 @@ overrides: {{train.steps: {steps}, train.log_every: {log_every}, train.checkpoin
 """
 
 
+def stub_path() -> str:
+    """PYTHONPATH for the driver and the workers: the stubs, then this checkout's mdd (not an installed one)."""
+    return os.pathsep.join(p for p in (str(STUB), str(HERE.parent), os.environ.get("PYTHONPATH", "")) if p)
+
+
 # -- what the stubs and the driver left behind -----------------------------------------------------
 def stub_work(log: Path) -> tuple[float, float | None, float | None, int]:
     """(seconds of stub work, the last piece's end, the first piece's start, pieces) from the stubs'
@@ -149,7 +154,7 @@ class Bench:
         run_dir = self.root / tag
         run_dir.mkdir()
         stub_log = run_dir / "stub.jsonl"
-        env = {"PYTHONPATH": os.pathsep.join([str(STUB), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+        env = {"PYTHONPATH": stub_path(),
                "MDD_STUB_SECONDS": str(length), "MDD_STUB_LOG": str(stub_log),
                "MDD_DATA_DIR": str(self.data), "MLFLOW_TRACKING_URI": self.tracking}
         head_procs = len(self.drill.procs)

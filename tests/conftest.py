@@ -185,8 +185,23 @@ def postgres(tmp_path_factory):
             subprocess.run(["psql", "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", "-c", statement],
                            env=env, check=True, capture_output=True)
 
+    start = as_pg + [f"{pg}/pg_ctl", "-D", str(data), "-l", str(data / "server.log"), "-w", "-o",
+                     f"-p {port} -k {data} -c listen_addresses=127.0.0.1", "start"]
+    stop = as_pg + [f"{pg}/pg_ctl", "-D", str(data), "-m", "immediate", "stop"]
+    server = _Postgres(f"127.0.0.1:{port}", make_db, lambda: subprocess.run(start, check=True, capture_output=True),
+                       lambda: subprocess.run(stop, check=True, capture_output=True))
     try:
-        yield f"127.0.0.1:{port}", make_db
+        yield server
     finally:
-        subprocess.run(as_pg + [f"{pg}/pg_ctl", "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        subprocess.run(stop, capture_output=True)
         shutil.rmtree(root, ignore_errors=True)
+
+
+class _Postgres:
+    """The postgres fixture's server: ``host, make_db = server``; ``stop()`` and ``start()`` for outages."""
+
+    def __init__(self, host, make_db, start, stop):
+        self.host, self.make_db, self.start, self.stop = host, make_db, start, stop
+
+    def __iter__(self):
+        return iter((self.host, self.make_db))

@@ -36,6 +36,7 @@ from mdd.schedule import Schedule
 from mdd.sweep import prewarm
 from mdd.sweep.lease import Lease
 from mdd.sweep.space import ConstraintViolation, SearchSpace
+from mdd.sweep.study_storage import open_storage
 from mdd.sweep.results import Heartbeat, counted_trials, expected_remaining, format_table, ranked, verdict
 from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
 from mdd.sweep.workers import (PENDING_TIMEOUT, RayCluster, RayExecutor, WorkerLost, start_workers,
@@ -324,7 +325,8 @@ def _run_study(opts, ensure_dataset, echo, profile_cfg, cluster, cpus, device, g
     space = opts.space
     meta, storage = _prepare_dir(opts)
     try:
-        study = optuna.create_study(study_name=meta["study_name"], storage=storage, direction="maximize",
+        study = optuna.create_study(study_name=meta["study_name"], storage=open_storage(storage, echo),
+                                    direction="maximize",
                                     sampler=_sampler(space, opts.seed), pruner=_pruner(space),
                                     load_if_exists=opts.resume)
     except optuna.exceptions.DuplicatedStudyError:
