@@ -68,21 +68,23 @@ overrides: {{train.steps: {steps}, train.log_every: {log_every}, train.checkpoin
 """
 
 
-def stub_path() -> str:
-    """PYTHONPATH for the driver and the workers: the stubs, then this checkout's mdd (not an installed one)."""
-    return os.pathsep.join(p for p in (str(STUB), str(HERE.parent), os.environ.get("PYTHONPATH", "")) if p)
+def stub_path(checkout: Path = HERE.parent) -> str:
+    """PYTHONPATH for the driver and the workers: the stubs, then ``checkout``'s mdd (this one's by
+    default, never an installed one)."""
+    return os.pathsep.join(p for p in (str(STUB), str(checkout), os.environ.get("PYTHONPATH", "")) if p)
 
 
 # -- what the stubs and the driver left behind -----------------------------------------------------
 def stub_work(log: Path) -> tuple[float, float | None, float | None, int]:
-    """(seconds of stub work, the last piece's end, the first piece's start, pieces) from the stubs'
-    JSON lines."""
+    """(seconds of stub work, the last piece's end, the first piece's start, pieces, trials trained) from
+    the stubs' JSON lines (a trial trains in one folder per task and seed)."""
     if not log.exists():
-        return 0.0, None, None, 0
+        return 0.0, None, None, 0, 0
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
     if not rows:
-        return 0.0, None, None, 0
-    return (sum(r["seconds"] for r in rows), max(r["end"] for r in rows), min(r["start"] for r in rows), len(rows))
+        return 0.0, None, None, 0, 0
+    return (sum(r["seconds"] for r in rows), max(r["end"] for r in rows), min(r["start"] for r in rows), len(rows),
+            len({r["dir"] for r in rows}))
 
 
 def _time_file(path: Path) -> dict:
@@ -148,13 +150,13 @@ class Bench:
         return f"{self.pg}/{name}"
 
     def run(self, harness: str, workers: int, length: float, prune: bool, rounds: int,
-            tune_reuse: bool = False) -> dict:
+            tune_reuse: bool = False, checkout: Path = HERE.parent, label: str | None = None) -> dict:
         self.runs += 1
         tag = f"{harness}-w{workers}-t{length:g}-{'prune' if prune else 'full'}-{self.runs}"
         run_dir = self.root / tag
         run_dir.mkdir()
         stub_log = run_dir / "stub.jsonl"
-        env = {"PYTHONPATH": stub_path(),
+        env = {"PYTHONPATH": stub_path(checkout),
                "MDD_STUB_SECONDS": str(length), "MDD_STUB_LOG": str(stub_log),
                "MDD_DATA_DIR": str(self.data), "MLFLOW_TRACKING_URI": self.tracking}
         head_procs = len(self.drill.procs)
@@ -192,19 +194,30 @@ class Bench:
         if proc.returncode != 0:
             tail = (run_dir / "driver.log").read_text()[-2000:]
             raise RuntimeError(f"{tag}: the driver exited {proc.returncode}:\n{tail}")
-        work, last_end, first_start, pieces = stub_work(stub_log)
+        work, last_end, first_start, pieces, trained = stub_work(stub_log)
+        rows_log = [json.loads(line) for line in stub_log.read_text().splitlines()] if stub_log.exists() else []
+        firsts: dict[int, float] = {}
+        for r in rows_log:
+            firsts[r["pid"]] = min(firsts.get(r["pid"], r["start"]), r["start"])
+        # the harness's time inside a piece of work (MLflow calls, checkpoints): its wall beyond the stub's sleep
+        inside = sum(r["end"] - r["start"] - r["seconds"] for r in rows_log)
         driver = _time_file(timing)
         counted = (self._mdd_counts(storage) if harness == "mdd" else
                    json.loads((run_dir / "tune" / "counts.json").read_text()))
         finished = counted["complete"] + counted["pruned"]
         wall = end - start
-        row = {"harness": harness + ("-reuse" if tune_reuse else ""), "workers": workers, "trial_seconds": length,
+        row = {"harness": label or harness + ("-reuse" if tune_reuse else ""), "workers": workers,
+               "startup_seconds": round(first_start - start, 1) if first_start else None,
+               "all_started_seconds": round(max(firsts.values()) - start, 1) if firsts else None,
+               "in_piece_overhead_per_trial": round(inside / max(trained, 1), 2), "trial_seconds": length,
                "pruning": prune, "trials": trials, **counted, "wall_seconds": round(wall, 1),
                "work_seconds": round(work, 1), "utilization": round(work / (workers * wall), 4),
                "busy_utilization": (round(work / (workers * (last_end - first_start)), 4)
                                     if last_end and first_start else None),
                "trials_per_hour": round(finished * 3600 / wall, 1),
-               "ideal_per_hour": round(workers * 3600 / (work / finished), 1) if finished and work else None,
+               # mdd reuses a schedule it has measured (a duplicate TPE proposal) instead of training it again
+               "trained": trained, "trained_per_hour": round(trained * 3600 / wall, 1),
+               "ideal_per_hour": round(workers * 3600 / (work / trained), 1) if trained and work else None,
                "driver_cpu_per_trial": round(driver["cpu"] / max(finished, 1), 4),
                "tail_seconds": round(end - last_end, 1) if last_end else None,
                "driver_peak_mb": round(driver["peak_mb"], 1), "worker_peak_mb": round(worker_mb, 1),
@@ -253,6 +266,11 @@ def figure(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def _commit(checkout: Path) -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=checkout, capture_output=True,
+                          text=True).stdout.strip()
+
+
 def machine() -> str:
     model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                   if line.startswith("model name")), platform.processor())
@@ -266,7 +284,10 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=3, help="trials = rounds x workers")
     parser.add_argument("--prune-workers", type=int, nargs="*", default=[16],
                         help="worker counts that also run the pruning mix (at the longest length)")
-    parser.add_argument("--harness", nargs="+", choices=["mdd", "tune", "tune-reuse"], default=["mdd", "tune"])
+    parser.add_argument("--harness", nargs="+", choices=["mdd", "mdd-base", "tune", "tune-reuse"], default=["mdd", "tune"],
+                        help="mdd-base: mdd from the --baseline checkout, for a before/after in one run")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="another checkout of mdd (e.g. `git worktree add /tmp/base COMMIT`) run as mdd-base")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--figure", type=Path, default=None)
     parser.add_argument("--keep", action="store_true", help="keep the run folders (printed) for a look")
@@ -286,13 +307,17 @@ def main() -> int:
         from tqdm import tqdm
 
         for harness, workers, length, prune in tqdm(plan, desc="bench_scale", unit="run"):
-            rows.append(bench.run("tune" if harness.startswith("tune") else harness, workers, length, prune,
-                                  args.rounds, tune_reuse=harness == "tune-reuse"))
+            base = harness == "mdd-base"
+            if base and args.baseline is None:
+                parser.error("--harness mdd-base needs --baseline CHECKOUT")
+            label = f"mdd@{_commit(args.baseline)}" if base else None
+            rows.append(bench.run("tune" if harness.startswith("tune") else "mdd", workers, length, prune,
+                                  args.rounds, tune_reuse=harness == "tune-reuse",
+                                  checkout=args.baseline if base else HERE.parent, label=label))
     finally:
         bench.close()
     result = {"benchmark": "bench_scale", "machine": machine(), "date": time.strftime("%Y-%m-%d"),
-              "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
-                                       text=True).stdout.strip(),
+              "commit": _commit(HERE.parent),
               "label": args.label, "steps": STEPS, "log_every": LOG_EVERY, "checkpoint_every": CHECKPOINT_EVERY,
               "rounds": args.rounds, "rows": rows}
     if args.json:

@@ -16,10 +16,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 from mdd.schedule import Schedule  # noqa: E402
 
 
-def schedule_diagram(schedules: dict[str, Schedule | str], path: str | Path, title: str | None = None) -> list[Path]:
+def schedule_diagram(schedules: dict[str, Schedule | str], path: str | Path, title: str | None = None,
+                     formats: tuple[str, ...] = (".png", ".pdf")) -> list[Path]:
     """Where along the horizon each schedule's planned states fall, and its jump K_i per position.
 
-    Writes PNG and PDF next to each other; returns both paths.
+    Writes PNG and PDF (``formats``) next to each other; returns their paths.
     """
     items = {label: Schedule.parse(s) for label, s in schedules.items()}
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 1.2 + 0.9 * len(items) + 2.2), height_ratios=[len(items), 3])
@@ -37,14 +38,14 @@ def schedule_diagram(schedules: dict[str, Schedule | str], path: str | Path, tit
     if title:
         top.set_title(title)
     fig.tight_layout()
-    return save(fig, path)
+    return save(fig, path, formats)
 
 
-def save(fig, path: str | Path) -> list[Path]:
-    """PNG and PDF of ``fig`` beside each other (cropped to its contents); returns both paths."""
+def save(fig, path: str | Path, formats: tuple[str, ...] = (".png", ".pdf")) -> list[Path]:
+    """PNG and PDF (``formats``) of ``fig`` beside each other (cropped to its contents); returns their paths."""
     path = Path(path).with_suffix("")
     path.parent.mkdir(parents=True, exist_ok=True)
-    out = [path.with_suffix(".png"), path.with_suffix(".pdf")]
+    out = [path.with_suffix(suffix) for suffix in formats]
     for p in out:
         fig.savefig(p, dpi=130, bbox_inches="tight", metadata=_metadata(p))
     plt.close(fig)

@@ -32,8 +32,8 @@ def test_a_stub_sweep_logs_what_a_real_trial_logs_and_accounts_its_work(tmp_path
     done = [t for t in study.trials if t.state.name == "COMPLETE"]
     assert len(done) == 3
 
-    work, last_end, first_start, pieces = stub_work(log)
-    assert pieces == 6 and work == pytest.approx(3 * 0.4)  # two rungs of training per trial
+    work, last_end, first_start, pieces, trained = stub_work(log)
+    assert pieces == 6 and trained == 3 and work == pytest.approx(3 * 0.4)  # two rungs of training per trial
     assert last_end > first_start
     client = tracking.client()
     for t in done:

@@ -247,7 +247,8 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
         _save_trial_run_id(work, trial_run.run_id)
         if run_id is None:
             with tempfile.TemporaryDirectory() as tmp:
-                for fig in schedule_diagram({str(schedule): schedule}, Path(tmp) / "schedule"):
+                # PNG only: the dashboard shows it, and a PDF per trial doubles the figure's cost
+                for fig in schedule_diagram({str(schedule): schedule}, Path(tmp) / "schedule", formats=(".png",)):
                     trial_run.artifact(str(fig))
         for rung, stop in enumerate(stops):
             for t in tasks:
