@@ -16,6 +16,11 @@ from typing import Any, Iterator
 
 from mdd.paths import default_tracking_uri
 
+# MLflow's telemetry thread, when it cannot reach its server (a cluster's nodes often cannot), removes an
+# environment variable while other threads' requests read os.environ: a sweep's log call then failed
+# with KeyError('_MLFLOW_TELEMETRY_SESSION_ID') (1 trial in 48 at 16 workers). Off unless a user sets it.
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
 PARENT_TAG = "mlflow.parentRunId"
 EXPERIMENT_KIND = "mlflow.experimentKind"
 
@@ -122,29 +127,11 @@ def dashboard(experiment: str, uri: str | None = None) -> tuple[str | None, str]
         return None, f"{redact(uri).rstrip('/')}/{page}"
     return f"mlflow ui --backend-store-uri {uri} --port 5000", f"http://127.0.0.1:5000/{page}"
 
-def _deferred() -> bool:
-    """Metrics go to an MLflow server in the background (MLflow's asynchronous logging), so a training
-    step never waits on a request; a local store is written at once (its lock retries need the call)."""
-    return default_tracking_uri().startswith(("http://", "https://"))
-
-
 class Tracker:
-    """Logs to one MLflow run; a no-op when tracking is off (run_id None).
-
-    Metrics sent to a server are queued (``flush`` waits until they are stored): the run's end, a
-    read of its history (``last_step``) and the training's checkpoints flush first, so a checkpoint
-    never exists before the metrics of the steps it holds.
-    """
+    """Logs to one MLflow run; a no-op when tracking is off (run_id None)."""
 
     def __init__(self, run_id: str | None):
         self.run_id = run_id
-        self._pending: list = []
-
-    def flush(self) -> None:
-        """Wait until every metric queued here is stored; raises what storing one raised."""
-        pending, self._pending = self._pending, []
-        for operation in pending:
-            operation.wait()
 
     def params(self, values: dict[str, Any]) -> None:
         if self.run_id:
@@ -157,17 +144,13 @@ class Tracker:
             from mlflow.entities import Metric
 
             now = int(time.time() * 1000)
-            metrics = [Metric(k, float(v), now, step or 0) for k, v in values.items()]
-            if _deferred():
-                self._pending.append(client().log_batch(self.run_id, metrics=metrics, synchronous=False))
-            else:
-                _retrying(client().log_batch, self.run_id, metrics=metrics)
+            _retrying(client().log_batch, self.run_id,
+                      metrics=[Metric(k, float(v), now, step or 0) for k, v in values.items()])
 
     def last_step(self, key: str) -> int:
         """The highest step at which ``key`` was logged to this run (-1 if never, or tracking off)."""
         if not self.run_id:
             return -1
-        self.flush()
         history = _retrying(client().get_metric_history, self.run_id, key)
         return max((m.step for m in history), default=-1)
 
@@ -215,13 +198,7 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         status = "KILLED"
         raise
     finally:
-        try:
-            tracker.flush()
-        except Exception:
-            status = "FAILED"  # a metric that could not be stored fails the run, loudly
-            raise
-        finally:
-            _retrying(c.set_terminated, run_id, status=status)
+        _retrying(c.set_terminated, run_id, status=status)
 
 
 def _exists(c, run_id: str) -> bool:
@@ -272,7 +249,6 @@ def log_to_run(run_id: str, values: dict[str, float], tags: dict[str, str] | Non
     tracker = Tracker(run_id)
     if values:
         tracker.metrics(values, step=step)
-        tracker.flush()
     if tags:
         tracker.tags(tags)
     for path in artifacts or []:

@@ -334,7 +334,6 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
                 bar.set_postfix({k.split("/")[1]: f"{v:.3f}" for k, v in losses.items()})
                 sums, counts = {}, {}
             if trainer.step % cfg.train.checkpoint_every == 0 or trainer.step == last:
-                tracker.flush()  # the steps a checkpoint holds are logged before it exists
                 elapsed = seconds_before + time.perf_counter() - start
                 checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "", "dataset": dataset_source,
                                                     "train_seconds": elapsed}), ckpt_path)

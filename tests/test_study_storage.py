@@ -114,3 +114,8 @@ def test_the_study_rides_out_a_postgres_restart(postgres):
     restart.join()
     assert [t.value for t in study.trials] == [1.0, 2.0]
     assert len(said) == 1
+
+
+def test_the_study_storage_keeps_optunas_cache_of_finished_trials(tmp_path):
+    storage = open_storage(f"sqlite:///{tmp_path / 's.db'}")
+    assert type(storage.inner) is type(optuna.storages.get_storage(f"sqlite:///{tmp_path / 'o.db'}"))

@@ -88,7 +88,6 @@ def train(task, schedule, cfg, dataset, run_dir, resume=False, profile="", datas
                 tracker.metrics({"loss/planner": 0.5 * decay, "loss/critic": 0.2 * decay,
                                  "loss/invdyn": 0.3 * decay, "lr": cfg.planner.lr}, step=step)
             if step % cfg.train.checkpoint_every == 0 or step == last:
-                getattr(tracker, "flush", lambda: None)()  # as train does (a baseline's Tracker may lack it)
                 checkpoint.save({"step": step, "mlflow_run_id": tracker.run_id or "", "task": task.name,
                                  "schedule": str(schedule), "jumps": list(schedule.jumps)}, ckpt)
         tracker.metrics({"time/train_seconds": slept}, step=step)

@@ -1,9 +1,10 @@
 """The study's Optuna storage, riding out short outages of its database.
 
 A sweep's driver asks and tells through Optuna's RDB storage for hours; a PostgreSQL restart (a
-failover, an upgrade, a node reboot) must not end it. ``open_storage`` gives Optuna's own
-``RDBStorage`` (its connection pool checks a connection before use, so one left dead by a restart is
-replaced) behind ``RetryingStorage``: every storage call that fails because the database cannot be
+failover, an upgrade, a node reboot) must not end it. ``open_storage`` gives the storage Optuna
+itself would open (its ``RDBStorage``, whose connection pool checks a connection before use so one
+left dead by a restart is replaced, behind Optuna's cache of finished trials) behind
+``RetryingStorage``: every storage call that fails because the database cannot be
 reached is made again with backoff, for up to ``OUTAGE`` seconds, then fails loudly. Errors that
 are not about the connection (a bad value, an integrity error) are raised at once.
 """
@@ -50,8 +51,10 @@ def _delegate(name: str) -> Callable:
 
 
 class _Retrying:
-    def __init__(self, inner: BaseStorage, outage: float = OUTAGE, echo: Callable[[str], None] | None = None):
+    def __init__(self, inner: BaseStorage, outage: float = OUTAGE, echo: Callable[[str], None] | None = None,
+                 reset: Callable[[], None] | None = None):
         self.inner, self.outage, self.echo = inner, outage, echo
+        self.reset = reset or inner.remove_session  # drops the connections a lost database left behind
 
     def __getattr__(self, name: str) -> Any:  # anything else the inner storage has (its url, engine)
         if name == "inner":
@@ -79,7 +82,7 @@ class _Retrying:
                               f"{self.outage:.0f} s")
                 failed = exc
             try:
-                self.inner.remove_session()  # the next attempt gets a fresh connection from the pool
+                self.reset()  # the next attempt gets a fresh connection from the pool
             except Exception:  # noqa: BLE001 (nothing to release while the database is down)
                 pass
             time.sleep(delay)
@@ -102,6 +105,11 @@ RetryingStorage.__doc__ = "An Optuna storage whose calls wait out an unreachable
 
 
 def open_storage(url: str, echo: Callable[[str], None] | None = None, outage: float = OUTAGE) -> BaseStorage:
-    """Optuna's RDB storage for ``url``, retrying its calls through database outages of up to ``outage`` s."""
+    """Optuna's storage for ``url`` as Optuna would open it (its RDB storage behind its cache of finished
+    trials, ``optuna.storages.get_storage``), retrying its calls through database outages of up to
+    ``outage`` s."""
+    import optuna
+
     engine_kwargs = {} if url.startswith("sqlite") else {"pool_pre_ping": True}
-    return RetryingStorage(RDBStorage(url, engine_kwargs=engine_kwargs), outage=outage, echo=echo)
+    rdb = RDBStorage(url, engine_kwargs=engine_kwargs)
+    return RetryingStorage(optuna.storages.get_storage(rdb), outage=outage, echo=echo, reset=rdb.remove_session)
