@@ -67,6 +67,7 @@ class FaultRun:
         self.bench = Bench(self.root)
         self.drill = self.bench.drill
         self.events: list[dict] = []
+        self.killed: set[int] = set()
         self.t0 = time.time()
 
     def event(self, what: str, **extra) -> None:
@@ -82,8 +83,10 @@ class FaultRun:
         self.env = {**self.drill.env, **env}
         self.address = self.drill.ray_head(num_cpus=a.workers, env=env)
         space = self.root / "space.yaml"
+        # random proposals: TPE repeats measured schedules, which the sweep reuses rather than trains
         space.write_text(SPACE.format(rungs=2, rung_episodes=RUNG_EPISODES, episodes=EPISODES, pruner="median",
-                                      steps=STEPS, log_every=LOG_EVERY, checkpoint_every=CHECKPOINT_EVERY))
+                                      steps=STEPS, log_every=LOG_EVERY, checkpoint_every=CHECKPOINT_EVERY)
+                         .replace("sampler: tpe", "sampler: random"))
         self.storage = self.bench._createdb("optuna_faults")
         self.out = self.root / "sweep"
         self.cmd = [str(BIN / "mdd-sweep"), "maze2d", "--tasks", "maze2d-umaze", "--space", str(space),
@@ -102,11 +105,12 @@ class FaultRun:
 
     # -- faults ----------------------------------------------------------------------------------
     def kill_worker(self) -> bool:
-        pids = running_trial_workers()
+        pids = [p for p in running_trial_workers() if p not in self.killed]
         if not pids:
             return False
         pid = random.choice(pids)
         _kill(pid)
+        self.killed.add(pid)  # a killed process lingers in /proc until reaped: never counted twice
         self.event("SIGKILL worker", pid=pid)
         return True
 
@@ -226,6 +230,7 @@ class FaultRun:
             "trials": len(done), "trials_asked": self.args.trials,
             "kills": sum(e["what"] in ("SIGKILL worker", "kill -9 driver") for e in self.events),
             "worker_kills": sum(e["what"] == "SIGKILL worker" for e in self.events),
+            "duplicates_reused": sum("duplicate_of" in t.user_attrs for t in done),
             "restarts": sum(e["what"] in ("mlflow server started", "postgresql started") for e in self.events),
             "lost": max(0, self.args.trials - len(done)) + len(failed) + len(unfinished_dirs),
             "repeated": repeated,

@@ -451,6 +451,36 @@ def test_a_retry_skips_the_rungs_an_earlier_attempt_evaluated_and_reported(tmp_p
         assert len(steps) == len(set(steps)), (key, sorted(steps))  # no step logged twice
 
 
+@pytest.mark.parametrize("prune", [True, False], ids=["pruned", "complete"])
+def test_an_attempt_that_died_after_logging_its_outcome_is_retried_without_logging_it_twice(
+        tmp_path, umaze_dataset_path, prune):
+    """Found by bench_faults: a pruned trial's worker killed after it logged time/seconds; its retry
+    logged it again. The retry of a finished attempt (a reply lost with its worker) logs nothing twice."""
+    from mdd import tracking
+
+    task = get_task("maze2d-umaze")
+    ref = DatasetRef.of(task, storage.load(umaze_dataset_path), str(umaze_dataset_path))
+    experiment = f"test-outcome-{prune}"
+    spec = TrialSpec(number=3, schedule="15x31", tasks=[task.name], datasets={task.name: ref}, profile="smoke",
+                     overrides={"train.steps": 8, "train.checkpoint_every": 4}, rungs=2, rung_episodes=1,
+                     episodes=1, work_dir=str(tmp_path / "trial"), experiment=experiment)
+
+    class Answers:
+        def report(self, number, value, step):
+            return prune
+
+    first = run_trial(spec, Answers())
+    again = run_trial(spec, Answers())  # the first attempt's result never reached the driver
+    assert first.pruned is again.pruned is prune and again.value == first.value
+    c = tracking.client()
+    (trial_run,) = [r for r in c.search_runs([c.get_experiment_by_name(experiment).experiment_id])
+                    if r.data.tags.get("mdd.kind") == "trial"]
+    keys = ("time/seconds", "rung/score") + (() if prune else ("score/mean", "score/" + task.name))
+    for key in keys:
+        steps = [m.step for m in c.get_metric_history(trial_run.info.run_id, key)]
+        assert steps and len(steps) == len(set(steps)), (key, steps)
+
+
 def test_a_resumed_run_does_not_log_again_the_steps_the_dead_attempt_logged_past_its_checkpoint(
         tmp_path, umaze_dataset_path):
     from mdd import tracking

@@ -55,7 +55,7 @@ def _record(kind: str, run_dir: Path, start: float, seconds: float, **extra) -> 
 def train(task, schedule, cfg, dataset, run_dir, resume=False, profile="", dataset_source="", progress=False,
           track=True, stop_after=None, experiment=None, parent_run_id=None, extra_tags=None, device_override=None,
           **_ignored):
-    from mdd import checkpoint, tracking
+    from mdd import atomic, checkpoint, tracking
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -71,12 +71,18 @@ def train(task, schedule, cfg, dataset, run_dir, resume=False, profile="", datas
     tags = {"mdd.task": task.name, "mdd.schedule": str(schedule), "mdd.profile": profile, "mdd.stub": "1",
             **(extra_tags or {})}
     start, slept = time.time(), 0.0
+    # as train does: a start that died before its first checkpoint is continued in the run it opened
+    info = run_dir / "run.json"
+    started = json.loads(info.read_text()).get("mlflow_run_id") if info.exists() else None
+    run_id = state["mlflow_run_id"] if state else started
     with tracking.run(experiment or f"mdd/{task.name}", run_name=f"{task.name} {schedule}",
-                      run_id=state["mlflow_run_id"] if state else None, params=params, tags=tags,
-                      parent_run_id=parent_run_id, enabled=track) as tracker:
-        if state is None:
+                      run_id=run_id, params=params, tags=tags, parent_run_id=parent_run_id,
+                      enabled=track) as tracker:
+        atomic.write_json(info, {"mlflow_run_id": tracker.run_id})
+        reopened = state is not None or (run_id is not None and tracker.run_id == run_id)
+        logged = tracker.last_step("lr") if reopened else -1
+        if not reopened or tracker.last_step("params/planner") < 0:
             tracker.metrics({"params/planner": 1.0e6, "params/critic": 2.0e5, "params/invdyn": 3.0e5}, step=0)
-        logged = tracker.last_step("lr") if state is not None else -1
         every = sorted({cfg.train.log_every, cfg.train.checkpoint_every})
         while step < last:
             nxt = min([last] + [(step // e + 1) * e for e in every])

@@ -290,7 +290,8 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
                 # the dashboard's runs table shows names: the outcome goes into it
                 trial_run.tags({"mdd.state": "pruned",
                                 "mlflow.runName": f"trial {spec.number} {schedule}: pruned at rung {rung + 1} ({value:.1f})"})
-                trial_run.metrics({"time/seconds": seconds})
+                if trial_run.last_step("time/seconds") < 0:  # a retry of an attempt that died after logging it
+                    trial_run.metrics({"time/seconds": seconds})
                 return TrialResult(spec.number, str(schedule), True, value, se, scores, rung, seconds, trial_run.run_id)
         value, se, scores = _summaries(evaluate_all(spec.episodes))
         seconds = time.perf_counter() - start
@@ -298,7 +299,8 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
         for name, s in scores.items():
             metrics[f"score/{name}"] = s["mean"]
             metrics[f"score_se/{name}"] = s["se"]
-        trial_run.metrics(metrics, step=total)
+        if trial_run.last_step("score/mean") < total:  # not when an attempt that died had logged them
+            trial_run.metrics(metrics, step=total)
         trial_run.tags({"mdd.state": "complete", "mlflow.runName": f"trial {spec.number} {schedule}: {value:.1f} ± {se:.1f}"})
         attempt.log(f"complete: {value:.2f} ± {se:.2f} ({seconds:.0f} s)")
         return TrialResult(spec.number, str(schedule), False, value, se, scores, len(stops) - 1, seconds,
