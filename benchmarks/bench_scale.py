@@ -258,7 +258,7 @@ def figure(rows: list[dict], path: Path) -> None:
     ax.set_xlabel("workers")
     ax.set_ylabel("utilization (stub work / workers x wall)")
     ax.set_ylim(0, 1.02)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper right")
     ax.set_title("sweep harness cost, stub trials (one machine)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

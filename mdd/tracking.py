@@ -168,8 +168,12 @@ class Tracker:
 @contextlib.contextmanager
 def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         params: dict[str, Any] | None = None, tags: dict[str, str] | None = None,
-        parent_run_id: str | None = None, enabled: bool = True) -> Iterator[Tracker]:
-    """Open (or reopen, given ``run_id``) a run; it ends FINISHED, or FAILED on an exception."""
+        parent_run_id: str | None = None, enabled: bool = True, unique: tuple[str, ...] = ()) -> Iterator[Tracker]:
+    """Open (or reopen, given ``run_id``) a run; it ends FINISHED, or FAILED on an exception.
+
+    ``unique``: tags that name this run among its parent's children. Without ``run_id``, a child of
+    ``parent_run_id`` with the same values of them is reopened rather than duplicated: an attempt that
+    died between creating its run and recording the run's id left it behind."""
     if not enabled:
         yield Tracker(None)
         return
@@ -179,6 +183,16 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         all_tags[PARENT_TAG] = parent_run_id
     if run_id is not None and not _exists(c, run_id):
         run_id = None  # recorded in another store (or deleted there): start a new run
+    if run_id is None and parent_run_id and unique:
+        run_id = _child_run(c, experiment, parent_run_id, {k: all_tags[k] for k in unique})
+        if run_id is not None:
+            _retrying(c.update_run, run_id, status="RUNNING")
+            tracker = Tracker(run_id)
+            tracker.tags(all_tags)
+            if params:
+                tracker.params(params)  # the dead attempt may have died before it logged them (same values)
+            yield from _finish(c, run_id, tracker)
+            return
     if run_id is None:
         created = _retrying(c.create_run, experiment_id(experiment), run_name=run_name, tags=all_tags)
         run_id = created.info.run_id
@@ -190,6 +204,10 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         tracker = Tracker(run_id)
         if all_tags:
             tracker.tags(all_tags)
+    yield from _finish(c, run_id, tracker)
+
+
+def _finish(c, run_id: str, tracker: Tracker) -> Iterator[Tracker]:
     status = "FAILED"
     try:
         yield tracker
@@ -199,6 +217,14 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         raise
     finally:
         _retrying(c.set_terminated, run_id, status=status)
+
+
+def _child_run(c, experiment: str, parent_run_id: str, tags: dict[str, str]) -> str | None:
+    """The id of ``parent_run_id``'s child run in ``experiment`` that carries ``tags``, if there is one."""
+    quote = lambda v: str(v).replace("\\", "\\\\").replace("'", "\\'")
+    clauses = [f"tags.`{PARENT_TAG}` = '{quote(parent_run_id)}'"] + [f"tags.`{k}` = '{quote(v)}'" for k, v in tags.items()]
+    found = _retrying(c.search_runs, [experiment_id(experiment)], filter_string=" and ".join(clauses), max_results=2)
+    return found[0].info.run_id if found else None
 
 
 def _exists(c, run_id: str) -> bool:

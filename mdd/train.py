@@ -305,7 +305,7 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
     losses: dict[str, float] = {}
     with tracking.run(experiment or f"mdd/{task.name}", run_name=f"{task.name} {label}",
                       run_id=mlflow_run_id, params=params, tags=tags, parent_run_id=parent_run_id,
-                      enabled=track) as tracker:
+                      enabled=track, unique=("mdd.task", "mdd.seed")) as tracker:
         mlflow_run_id = tracker.run_id
         info["mlflow_run_id"] = mlflow_run_id
         _write_json(run_dir / RUN_FILE, info)

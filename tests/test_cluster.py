@@ -503,3 +503,29 @@ def test_a_resumed_run_does_not_log_again_the_steps_the_dead_attempt_logged_past
     for key in ("lr", "loss/planner"):
         steps = [m.step for m in c.get_metric_history(first.mlflow_run_id, key)]
         assert sorted(steps) == list(range(2, 21, 2)), (key, sorted(steps))  # every step once
+
+
+def test_a_trial_run_left_by_an_attempt_that_died_before_recording_it_is_reopened(tmp_path, umaze_dataset_path):
+    """Found by bench_faults: the driver's kill -9 took a worker between creating its trial's MLflow run and
+    writing trial.json; the retry opened a second run and the first stayed RUNNING."""
+    from mdd import tracking
+    from mdd.sweep.trial import TRIAL_FILE
+
+    task = get_task("maze2d-umaze")
+    ref = DatasetRef.of(task, storage.load(umaze_dataset_path), str(umaze_dataset_path))
+    experiment = "test-orphan"
+    parent = tracking.client().create_run(tracking.experiment_id(experiment)).info.run_id
+    spec = TrialSpec(number=4, schedule="15x31", tasks=[task.name], datasets={task.name: ref}, profile="smoke",
+                     overrides={"train.steps": 4, "train.checkpoint_every": 2}, rungs=1, episodes=1,
+                     work_dir=str(tmp_path / "trial"), experiment=experiment, parent_run_id=parent)
+    first = run_trial(spec)
+    (tmp_path / "trial" / TRIAL_FILE).unlink()  # as if it died before recording its run
+    for path in (tmp_path / "trial").rglob("run.json"):
+        path.unlink()  # and its training before recording its own
+    again = run_trial(spec)
+    assert again.run_id == first.run_id
+    c = tracking.client()
+    runs = c.search_runs([tracking.experiment_id(experiment)], filter_string=f"tags.`mlflow.parentRunId` = '{first.run_id}'")
+    assert len(runs) == 1 and runs[0].info.status == "FINISHED"
+    children = c.search_runs([tracking.experiment_id(experiment)], filter_string=f"tags.`mlflow.parentRunId` = '{parent}'")
+    assert [r.info.run_id for r in children] == [first.run_id]

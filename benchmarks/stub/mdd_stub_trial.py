@@ -28,6 +28,17 @@ import numpy as np
 SECONDS_ENV, LOG_ENV = "MDD_STUB_SECONDS", "MDD_STUB_LOG"
 
 
+def _takes_unique() -> bool:  # a baseline checkout's tracking.run may predate ``unique``
+    import inspect
+
+    from mdd import tracking
+
+    return "unique" in inspect.signature(tracking.run.__wrapped__).parameters
+
+
+_UNIQUE = None
+
+
 def stub_seconds() -> float:
     return float(os.environ.get(SECONDS_ENV, "5"))
 
@@ -70,6 +81,9 @@ def train(task, schedule, cfg, dataset, run_dir, resume=False, profile="", datas
               "jumps": json.dumps(list(schedule.jumps)), "horizon": schedule.horizon, "span": schedule.span}
     tags = {"mdd.task": task.name, "mdd.schedule": str(schedule), "mdd.profile": profile, "mdd.stub": "1",
             **(extra_tags or {})}
+    global _UNIQUE
+    if _UNIQUE is None:
+        _UNIQUE = _takes_unique()
     start, slept = time.time(), 0.0
     # as train does: a start that died before its first checkpoint is continued in the run it opened
     info = run_dir / "run.json"
@@ -77,7 +91,7 @@ def train(task, schedule, cfg, dataset, run_dir, resume=False, profile="", datas
     run_id = state["mlflow_run_id"] if state else started
     with tracking.run(experiment or f"mdd/{task.name}", run_name=f"{task.name} {schedule}",
                       run_id=run_id, params=params, tags=tags, parent_run_id=parent_run_id,
-                      enabled=track) as tracker:
+                      enabled=track, **({"unique": ("mdd.task", "mdd.seed")} if _UNIQUE else {})) as tracker:
         atomic.write_json(info, {"mlflow_run_id": tracker.run_id})
         reopened = state is not None or (run_id is not None and tracker.run_id == run_id)
         logged = tracker.last_step("lr") if reopened else -1

@@ -229,7 +229,7 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
               "seeds": json.dumps(spec.seeds), "tasks": ",".join(spec.tasks), "rungs": len(stops),
               **{f"override.{k}": v for k, v in spec.overrides.items()}}
     tags = {"mdd.schedule": str(schedule), "mdd.profile": spec.profile, "mdd.kind": "trial",
-            "mdd.trial": str(spec.number)}
+            "mdd.trial": str(spec.number), "mdd.work_dir": str(work.resolve())}
 
     def evaluate_all(episodes: int) -> dict[str, list[float]]:
         per_task: dict[str, list[float]] = {t.name: [] for t in tasks}
@@ -243,7 +243,8 @@ def run_trial(spec: TrialSpec, reporter: Reporter | None = None) -> TrialResult:
     run_id = _trial_run_id(work)  # a retried attempt continues the run its first attempt opened
     rungs = json.loads((work / RUNGS_FILE).read_text()) if (work / RUNGS_FILE).exists() else {}
     with tracking.run(spec.experiment, run_name=f"trial {spec.number} {schedule}", params=params, tags=tags,
-                      parent_run_id=spec.parent_run_id, enabled=spec.track, run_id=run_id) as trial_run:
+                      parent_run_id=spec.parent_run_id, enabled=spec.track, run_id=run_id,
+                      unique=("mdd.kind", "mdd.work_dir")) as trial_run:
         _save_trial_run_id(work, trial_run.run_id)
         if run_id is None:
             with tempfile.TemporaryDirectory() as tmp:
