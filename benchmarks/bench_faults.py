@@ -46,10 +46,11 @@ from cluster_drill import BIN, _kill, session_pids  # noqa: E402
 FINISHED = ("FINISHED", "FAILED", "KILLED")
 
 
-def running_trial_workers() -> list[int]:
-    """Worker processes in the middle of a trial (Ray titles them by the method they run)."""
+def running_trial_workers(session: int) -> list[int]:
+    """This bench's worker processes (in its Ray head's session) in the middle of a trial (Ray titles
+    them by the method they run); another sweep's on the machine are left alone."""
     pids = []
-    for entry in os.listdir("/proc"):
+    for entry in map(str, session_pids(session)):
         if entry.isdigit():
             try:
                 if Path(f"/proc/{entry}/cmdline").read_bytes().startswith(b"ray::TrialWorker.run"):
@@ -82,6 +83,7 @@ class FaultRun:
                "MDD_DATA_DIR": str(self.bench.data), "MLFLOW_TRACKING_URI": self.bench.tracking}
         self.env = {**self.drill.env, **env}
         self.address = self.drill.ray_head(num_cpus=a.workers, env=env)
+        self.head_session = self.drill.procs[-1].pid  # the head's session holds its raylet's workers
         space = self.root / "space.yaml"
         # random proposals: TPE repeats measured schedules, which the sweep reuses rather than trains
         space.write_text(SPACE.format(rungs=2, rung_episodes=RUNG_EPISODES, episodes=EPISODES, pruner="median",
@@ -105,7 +107,7 @@ class FaultRun:
 
     # -- faults ----------------------------------------------------------------------------------
     def kill_worker(self) -> bool:
-        pids = [p for p in running_trial_workers() if p not in self.killed]
+        pids = [p for p in running_trial_workers(self.head_session) if p not in self.killed]
         if not pids:
             return False
         pid = random.choice(pids)

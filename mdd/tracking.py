@@ -189,8 +189,11 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
             _retrying(c.update_run, run_id, status="RUNNING")
             tracker = Tracker(run_id)
             tracker.tags(all_tags)
-            if params:
-                tracker.params(params)  # the dead attempt may have died before it logged them (same values)
+            if params:  # those the dead attempt did not log (a re-enqueued trial's number differs: kept)
+                logged = _retrying(c.get_run, run_id).data.params
+                missing = {k: v for k, v in params.items() if k not in logged}
+                if missing:
+                    tracker.params(missing)
             yield from _finish(c, run_id, tracker)
             return
     if run_id is None:

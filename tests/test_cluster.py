@@ -522,6 +522,7 @@ def test_a_trial_run_left_by_an_attempt_that_died_before_recording_it_is_reopene
     (tmp_path / "trial" / TRIAL_FILE).unlink()  # as if it died before recording its run
     for path in (tmp_path / "trial").rglob("run.json"):
         path.unlink()  # and its training before recording its own
+    spec.number = 9  # re-enqueued by the driver: a new trial number, the same folder
     again = run_trial(spec)
     assert again.run_id == first.run_id
     c = tracking.client()
