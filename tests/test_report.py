@@ -263,7 +263,7 @@ def drawn(monkeypatch):
 
     figs = []
 
-    def keep(fig, path):
+    def keep(fig, path, formats=(".png", ".pdf")):
         figs.append(fig)
         return [Path(str(path) + ".png")]
 
