@@ -183,19 +183,10 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         all_tags[PARENT_TAG] = parent_run_id
     if run_id is not None and not _exists(c, run_id):
         run_id = None  # recorded in another store (or deleted there): start a new run
+    orphan = False
     if run_id is None and parent_run_id and unique:
         run_id = _child_run(c, experiment, parent_run_id, {k: all_tags[k] for k in unique})
-        if run_id is not None:
-            _retrying(c.update_run, run_id, status="RUNNING")
-            tracker = Tracker(run_id)
-            tracker.tags(all_tags)
-            if params:  # those the dead attempt did not log (a re-enqueued trial's number differs: kept)
-                logged = _retrying(c.get_run, run_id).data.params
-                missing = {k: v for k, v in params.items() if k not in logged}
-                if missing:
-                    tracker.params(missing)
-            yield from _finish(c, run_id, tracker)
-            return
+        orphan = run_id is not None
     if run_id is None:
         created = _retrying(c.create_run, experiment_id(experiment), run_name=run_name, tags=all_tags)
         run_id = created.info.run_id
@@ -207,10 +198,9 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         tracker = Tracker(run_id)
         if all_tags:
             tracker.tags(all_tags)
-    yield from _finish(c, run_id, tracker)
-
-
-def _finish(c, run_id: str, tracker: Tracker) -> Iterator[Tracker]:
+        if orphan and params:  # those its dead attempt did not log (a re-enqueued trial's number: kept)
+            logged = _retrying(c.get_run, run_id).data.params
+            tracker.params({k: v for k, v in params.items() if k not in logged})
     status = "FAILED"
     try:
         yield tracker
