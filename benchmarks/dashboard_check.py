@@ -69,7 +69,10 @@ def run(args) -> None:
         page = page.replace(":5000/", f":{port}/")
 
         print(f"2. serve the store: {command}", flush=True)
-        server = subprocess.Popen(command.split() + ["--host", "127.0.0.1"], env=env, cwd=root,
+        argv = command.split()
+        if (BIN / argv[0]).is_file():  # the mlflow installed beside this Python, as an activated venv would give
+            argv[0] = str(BIN / argv[0])
+        server = subprocess.Popen(argv + ["--host", "127.0.0.1"], env=env, cwd=root,
                                   stdout=open(root / "server.log", "wb"), stderr=subprocess.STDOUT,
                                   start_new_session=True)
         import urllib.request
