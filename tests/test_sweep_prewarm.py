@@ -148,3 +148,47 @@ def test_every_workers_first_trial_waits_for_the_training_prewarm_and_no_later_c
     assert calls[2:] == [("b", "run", ("a.prewarm",)), ("a", "run", ("a.prewarm",))]
     ex._call(trial, ex.refs.pop("a.run")[1], 0)  # the worker's next trial
     assert calls[4] == ("a", "run", ())
+
+
+def test_a_worker_busy_in_a_prewarm_longer_than_the_pending_timeout_is_placed_not_given_up(tmp_path, monkeypatch):
+    """A cold compile on a busy node can outlast --pending-timeout. The worker is placed all along: its
+    first trial runs after the prewarm, and the placement check never gives it up (it did when the
+    check's ping was sent after the prewarm and waited behind it: 'not placed', the worker killed)."""
+    import time
+    from types import SimpleNamespace
+
+    import ray
+
+    from mdd.sweep import workers
+    from mdd.sweep.trial import TrialSpec
+
+    monkeypatch.setenv("MDD_DATA_DIR", str(tmp_path))
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    cluster = workers.RayCluster(None, num_cpus=1, threads=1)
+    try:
+        @ray.remote(num_cpus=1)
+        class SlowToWarm:
+            def ping(self):
+                return "placed"
+
+            def prewarm(self, spec):
+                time.sleep(8)
+                return f"prewarm {spec.part}: 8 s"
+
+            def run(self, spec, reporter, *after):
+                return f"trial {spec.number} after {list(after)}"
+
+        worker = SlowToWarm.remote()
+        assert ray.get(worker.ping.remote(), timeout=120) == "placed"  # up before the clock starts, however busy the machine
+        lines = []
+        ex = workers.RayExecutor(cluster, None, [worker], echo=lines.append, pending_timeout=3.0)
+        ex.prewarm([SimpleNamespace(part="train")])
+        ex.submit(TrialSpec(number=0, schedule="15x31", tasks=[], datasets={}, profile="smoke"))
+        out, deadline = [], time.monotonic() + 90
+        while not out and time.monotonic() < deadline:
+            out = ex.poll()
+        assert out == [(0, "trial 0 after ['prewarm train: 8 s']")], lines
+        assert not any("not placed" in line for line in lines) and ex.slots == 1
+        ex.shutdown()
+    finally:
+        cluster.shutdown()

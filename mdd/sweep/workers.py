@@ -252,6 +252,10 @@ class RayExecutor:
     def prewarm(self, specs: list) -> None:
         """Start ``specs`` (mdd.sweep.prewarm.plan) on the workers. Every worker's first trial waits
         for the training graphs (it needs them at once); the evaluation graphs are needed a rung later."""
+        # Placed yet? Asked first: an actor runs its calls in order, so a ping sent after a prewarm
+        # longer than pending_timeout (a cold compile on a busy node) would give up a placed worker.
+        for handle in self.idle:
+            self._ping(handle)
         self.prewarms = [handle.prewarm.remote(spec) for handle, spec in zip(self.idle, specs)]
         self.barrier = [ref for ref, spec in zip(self.prewarms, specs) if spec is not None and spec.part == "train"]
 
@@ -259,8 +263,11 @@ class RayExecutor:
         after = self.barrier if id(handle) not in self.started else []
         self.started.add(id(handle))
         if id(handle) not in self.pings or losses:  # a new or restarted worker: is it placed?
-            self.pings[id(handle)] = (handle.ping.remote(), time.monotonic())
+            self._ping(handle)
         self.refs[handle.run.remote(spec, self.reporter, *after)] = (spec, handle, losses)
+
+    def _ping(self, handle) -> None:
+        self.pings[id(handle)] = (handle.ping.remote(), time.monotonic())
 
     def _unplaced(self) -> list:
         """Trials whose worker no node has had room for within ``pending_timeout``: given up, each
