@@ -10,7 +10,7 @@ jump:                  # range of every segment's K
 span:                  # bounds on K_1 + ... + K_31 (environment steps); optional
   min: 60
   max: 280             # a Kitchen episode lasts 280 steps
-profile: cpu           # training profile of every trial (mdd/config.py; Kitchen trains 30,000 steps there, where DV learns)
+profile: cpu           # training profile of every trial (mdd/config.py; Kitchen trains 50,000 steps there, where DV learns)
 # episodes: 20         # final evaluation episodes per task and seed (default: the profile's eval.episodes)
 fidelity:
   rungs: 3             # training is split in 3; the first 2 cut points are evaluated for pruning

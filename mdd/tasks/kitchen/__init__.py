@@ -190,9 +190,10 @@ _COMMON = dict(
     default_state="positions",
     profile_overrides={
         "paper": {"plan.candidates": 150},
-        # 30,000 steps: where DV's 4x31 learns kitchen-partial at the cpu networks (0.0 at 10,000
-        # steps, 18.8 at 20,000, 67.5 at 30,000 and at 50,000; BC 59.6; reports/kitchen.md)
-        "cpu": {"data.size": 200, "train.steps": 30000},
+        # 50,000 steps: where DV's 4x31 learns kitchen-partial at the cpu networks, 3 seeds 62.1
+        # [53.8, 67.5] against BC's 59.6. A run of 30,000 steps does not (a sweep's DV trial 15.0:
+        # its learning rate decays to 0 by then; the 67.5 at step 30,000 was a 50,000-step run's).
+        "cpu": {"data.size": 200, "train.steps": 50000},
         "smoke": {"data.size": 4},
     },
 )
