@@ -530,3 +530,16 @@ def test_a_trial_run_left_by_an_attempt_that_died_before_recording_it_is_reopene
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
     children = c.search_runs([tracking.experiment_id(experiment)], filter_string=f"tags.`mlflow.parentRunId` = '{parent}'")
     assert [r.info.run_id for r in children] == [first.run_id]
+
+
+def test_what_ray_wrote_while_connecting_is_shown_less_what_the_connection_answered():
+    """A connection that succeeded: Ray's INFO lines and its warning of a registration retry (a busy
+    machine's raylet slow to register) are not shown; anything else Ray warned of or errored is.
+    (The retry warning made a capacity refusal two lines under load.)"""
+    info = "[2026-12-24 08:44:21,101 I 3729 3729] core_worker.cc:1: Loaded authentication token from file\n"
+    retry = ("[2026-12-24 08:44:22,952 W 3729 3729] global_state_accessor.cc:505: Some processes that the driver "
+             "needs to connect to have not registered with GCS, so retrying. Have you run 'ray start' on this node?\n")
+    other = "[2026-12-24 08:44:23,000 W 3729 3729] core_worker.cc:9: something else Ray warns of\n"
+    error = "[2026-12-24 08:44:23,500 E 3729 3729] raylet_client.cc:7: an error\n"
+    assert workers.worth_showing(info + retry + other + error) == other + error
+    assert workers.worth_showing("plain text\n") == "plain text\n"

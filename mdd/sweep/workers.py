@@ -153,12 +153,20 @@ def _stderr_kept_on_success():
             os.close(saved)
         held.seek(0)  # reached only when the connection succeeded
         text = held.read()
-    kept = [line for line in text.decode(errors="replace").splitlines(keepends=True) if not _RAY_INFO.match(line)]
+    kept = worth_showing(text.decode(errors="replace"))
     if kept:
-        sys.stderr.write("".join(kept))
+        sys.stderr.write(kept)
 
 
-_RAY_INFO = re.compile(r"^\[[0-9-]+ [0-9:,]+ I \d+ \d+\] ")  # a Ray C++ log line at level INFO
+def worth_showing(ray_stderr: str) -> str:
+    """What Ray's core wrote while a connection that succeeded was made, less its INFO lines and the
+    warning of a registration it retried (a busy machine's raylet slow to register), which the
+    success has answered: left in, it made a one-line refusal two lines."""
+    return "".join(line for line in ray_stderr.splitlines(keepends=True) if not _RAY_ANSWERED.match(line))
+
+
+_RAY_ANSWERED = re.compile(r"^\[[0-9-]+ [0-9:,]+ (I \d+ \d+\] |W \d+ \d+\] global_state_accessor\.cc:\d+: "
+                           r"Some processes that the driver needs to connect to have not registered)")
 
 
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
