@@ -214,10 +214,14 @@ def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
 
 def _child_run(c, experiment: str, parent_run_id: str, tags: dict[str, str]) -> str | None:
     """The id of ``parent_run_id``'s child run in ``experiment`` that carries ``tags``, if there is one."""
-    quote = lambda v: str(v).replace("\\", "\\\\").replace("'", "\\'")
-    clauses = [f"tags.`{PARENT_TAG}` = '{quote(parent_run_id)}'"] + [f"tags.`{k}` = '{quote(v)}'" for k, v in tags.items()]
-    found = _retrying(c.search_runs, [experiment_id(experiment)], filter_string=" and ".join(clauses), max_results=2)
+    clauses = [f"tags.`{k}` = '{_quoted(v)}'" for k, v in {PARENT_TAG: parent_run_id, **tags}.items()]
+    found = _retrying(c.search_runs, [experiment_id(experiment)], filter_string=" and ".join(clauses), max_results=1)
     return found[0].info.run_id if found else None
+
+
+def _quoted(value) -> str:
+    """``value`` inside a single-quoted MLflow filter string."""
+    return str(value).replace("\\", "\\\\").replace("'", "\\'")
 
 
 def _exists(c, run_id: str) -> bool:
