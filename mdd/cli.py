@@ -166,7 +166,9 @@ def data_main(argv: list[str] | None = None) -> int:
         size = args.size or task.default_dataset_size
         if size < 1:
             raise MddError(f"dataset size {size} must be >= 1")
-        out = args.out or task.default_dataset_path()
+        from mdd.data.defaults import default_path
+
+        out = args.out or default_path(task, size, args.seed)  # where training looks for this size and seed
         start = time.perf_counter()
         ds = task.generate_dataset(size, seed=args.seed, progress=not args.quiet)
         storage.save(ds, out)

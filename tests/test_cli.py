@@ -138,6 +138,22 @@ def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path, script,
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing half-written
 
 
+def test_a_generated_dataset_of_another_size_or_seed_lies_where_training_looks(capsys, tmp_path, monkeypatch):
+    """`mdd-data generate TASK --size N --seed S` writes the file a profile with data.size N and data.seed S
+    loads, not the default size's (which a default run would then take, wrong size and all)."""
+    from mdd.cli import resolve_dataset
+    from mdd.tasks import get_task
+
+    monkeypatch.setenv("MDD_DATA_DIR", str(tmp_path))
+    assert data_main(["generate", "maze2d-umaze", "--steps", "3000", "--seed", "1", "--quiet"]) == 0
+    made = sorted(p.name for p in (tmp_path / "datasets").glob("*.hdf5"))
+    assert made == ["maze2d-umaze-3000-s1.hdf5"]
+    capsys.readouterr()
+    ds, path = resolve_dataset(get_task("maze2d-umaze"), None, 3000, seed=1, progress=False)
+    assert path.endswith("maze2d-umaze-3000-s1.hdf5") and len(ds) == 3000 and ds.meta["seed"] == 1
+    assert "generating" not in capsys.readouterr().err  # found, not made again
+
+
 @pytest.mark.slow
 def test_a_stale_generated_dataset_is_regenerated(capsys, tmp_path, monkeypatch):
     import h5py
