@@ -238,6 +238,26 @@ def test_a_domains_score_figure_shows_the_dv_group_that_covers_the_most_tasks(tm
     assert {"DV": "15x31", "best measured": "5x10,20x21"} in shown
 
 
+def test_a_domains_score_figure_keeps_to_the_tasks_its_whole_group_has(tmp_path, monkeypatch):
+    """DV measured on a second task before MDD is: the figure shows both on the task they share, not
+    DV alone on two."""
+    from mdd.report import build, figures
+
+    def rec(run, task, schedule, mean):
+        return {**_record(run, mean, recipe=3, schedule=schedule), "task": task, "id": f"{run}-{task}@100"}
+
+    records = [rec("dv", "maze2d-umaze", "15x31", 50.0), rec("dv", "maze2d-large", "15x31", 40.0),
+               rec("mdd", "maze2d-umaze", "5x10,20x21", 60.0)]
+    ms = tables.measurements(records)
+    titles = []
+    monkeypatch.setattr(figures, "score_intervals", lambda scores, path, title, **kw: titles.append((title, sorted(scores))) or [])
+    monkeypatch.setattr(figures, "schedule_diagram", lambda *a, **kw: [])
+    build._figures(ms, tables.build_table1(ms), tables.build_table2(ms), tmp_path, [])
+    title, rows = next(t for t in titles if t[0].startswith("maze2d"))
+    assert "maze2d-umaze" in title and "maze2d-large" not in title
+    assert any(r.startswith("MDD") for r in rows) and any(r.startswith("DV") for r in rows)
+
+
 def test_the_schedule_figure_falls_back_to_another_groups_best_where_the_dv_groups_has_none(tmp_path, monkeypatch):
     from mdd.report import build, figures
 

@@ -72,7 +72,11 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
         best = [r for r in best if base is not None and r.group == base.group] or best
         if best:
             schedules["best measured"] = best[-1].schedules[domain]
-        common = [n for n in names if base is not None and base.cells.get(n)]
+        # The tasks every row of the base's group has: DV measured on a second task before the others
+        # are does not leave it alone in the figure (else, all of the base row's tasks).
+        covered = [n for n in names if base is not None and base.cells.get(n)]
+        group = [r for r in rows if base is not None and r.group == base.group]
+        common = [n for n in covered if all(r.cells.get(n) for r in group)] or covered
         kept = tables.distinct_runs(rows, common)
         # Seeds are the bootstrap's runs when every row has two or more per task, else episodes are.
         by_seed = bool(kept) and all(len(r.cells[n].run_ids) >= 2 for r in kept for n in common)

@@ -31,7 +31,10 @@ def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path,
         matrices, lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)]), reps=reps)
     labels = list(matrices)
     width = 6 + 0.065 * max(len(label) for label in labels)  # room for the labels beside two panels
-    fig, axes = plt.subplots(1, 2, figsize=(width, 1.2 + 0.45 * len(labels)), sharey=True)
+    title_lines = title.count("\n") + 2  # and the line on the intervals
+    # constrained layout keeps the title, the panels' names and the axis label apart at any row count
+    fig, axes = plt.subplots(1, 2, figsize=(width, 1.0 + 0.22 * title_lines + 0.45 * len(labels)), sharey=True,
+                             layout="constrained")
     for k, (ax, name) in enumerate(zip(axes, ("Mean", "IQM"))):
         for row, label in enumerate(labels):
             lo, hi = interval[label][0][k], interval[label][1][k]
@@ -43,7 +46,6 @@ def score_intervals(scores: dict[str, dict[str, list[float]]], path: str | Path,
     axes[0].invert_yaxis()
     fig.supxlabel("normalized score")
     fig.suptitle(f"{title}\n95% stratified-bootstrap CIs ({reps} resamples)")
-    fig.tight_layout()
     return save(fig, path)
 
 
