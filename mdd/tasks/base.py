@@ -130,11 +130,6 @@ class Task(ABC):
     def overrides_for(self, profile: str) -> dict[str, Any]:
         return dict(self.profile_overrides.get(profile, {}))
 
-    def default_dataset_path(self):
-        from mdd.data.defaults import default_path
-
-        return default_path(self)
-
     def check_trainable(self, ds: Dataset, schedule: Schedule) -> None:
         """Reject, naming the task, a dataset that ``schedule`` cannot be trained on."""
         from mdd.data.windows import path_bounds, policy_segments
