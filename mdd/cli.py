@@ -163,7 +163,7 @@ def data_main(argv: list[str] | None = None) -> int:
                               "terminals": int(ds.terminals.sum()), "meta": ds.meta}, indent=2, default=str))
             return 0
         task = get_task(args.task)
-        size = args.size or task.default_dataset_size
+        size = task.default_dataset_size if args.size is None else args.size
         if size < 1:
             raise MddError(f"dataset size {size} must be >= 1")
         from mdd.data.defaults import default_path

@@ -138,6 +138,12 @@ def test_console_scripts_are_installed_and_exit_2_on_bad_input(tmp_path, script,
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing half-written
 
 
+def test_generating_a_dataset_of_size_0_is_refused(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MDD_DATA_DIR", str(tmp_path))
+    assert "dataset size 0 must be >= 1" in one_line_error(capsys, data_main(["generate", "maze2d-umaze", "--size", "0"]))
+    assert not (tmp_path / "datasets").exists()
+
+
 def test_a_generated_dataset_of_another_size_or_seed_lies_where_training_looks(capsys, tmp_path, monkeypatch):
     """`mdd-data generate TASK --size N --seed S` writes the file a profile with data.size N and data.seed S
     loads, not the default size's (which a default run would then take, wrong size and all)."""
