@@ -165,6 +165,39 @@ class Tracker:
             _retrying(client().log_artifact, self.run_id, path, artifact_path)
 
 
+class MetricBuffer:
+    """One run's metrics gathered and sent in one call: at ``flush`` or once the oldest has waited
+    ``seconds``. Training logs its losses every ``log_every`` steps, and on a tracking server each
+    call is a round trip (a sweep's 16 workers made 50 of them a trial, 1 s of its 4 s of overhead).
+
+    The caller flushes before each checkpoint: a run that dies then loses only steps after its
+    checkpoint, which its resumed attempt computes and logs again (no gap, no step twice)."""
+
+    BATCH = 1000  # MLflow's limit on metrics in one log_batch
+
+    def __init__(self, tracker: "Tracker", seconds: float = 10.0, clock=time.monotonic):
+        self.tracker, self.seconds, self.clock = tracker, seconds, clock
+        self.pending: list = []
+        self.since: float | None = None
+
+    def add(self, values: dict[str, float], step: int) -> None:
+        if not self.tracker.run_id:
+            return
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        self.pending += [Metric(k, float(v), now, step) for k, v in values.items()]
+        if self.since is None:
+            self.since = self.clock()
+        if self.clock() - self.since >= self.seconds or len(self.pending) >= self.BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        pending, self.pending, self.since = self.pending, [], None
+        for i in range(0, len(pending), self.BATCH):
+            _retrying(client().log_batch, self.tracker.run_id, metrics=pending[i:i + self.BATCH])
+
+
 @contextlib.contextmanager
 def run(experiment: str, run_name: str | None = None, run_id: str | None = None,
         params: dict[str, Any] | None = None, tags: dict[str, str] | None = None,

@@ -10,6 +10,7 @@ run ends with the same weights as an uninterrupted one.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -322,21 +323,28 @@ def train(task: Task, schedule: Schedule, cfg: Config, dataset: Dataset, run_dir
                    disable=not progress, mininterval=1.0)
         sums: dict[str, torch.Tensor] = {}
         counts: dict[str, int] = {}
-        while trainer.step < last:
-            for k, v in trainer.train_step().items():
-                sums[k] = sums[k] + v if k in sums else v
-                counts[k] = counts.get(k, 0) + 1
-            bar.update(1)
-            if trainer.step % cfg.train.log_every == 0 or trainer.step == last:
-                losses = {k: v.item() / counts[k] for k, v in sums.items()}  # the one host sync per interval
-                if trainer.step > logged:
-                    tracker.metrics(losses | {"lr": trainer.lr()}, step=trainer.step)
-                bar.set_postfix({k.split("/")[1]: f"{v:.3f}" for k, v in losses.items()})
-                sums, counts = {}, {}
-            if trainer.step % cfg.train.checkpoint_every == 0 or trainer.step == last:
-                elapsed = seconds_before + time.perf_counter() - start
-                checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "", "dataset": dataset_source,
-                                                    "train_seconds": elapsed}), ckpt_path)
+        buffer = tracking.MetricBuffer(tracker)
+        try:
+            while trainer.step < last:
+                for k, v in trainer.train_step().items():
+                    sums[k] = sums[k] + v if k in sums else v
+                    counts[k] = counts.get(k, 0) + 1
+                bar.update(1)
+                if trainer.step % cfg.train.log_every == 0 or trainer.step == last:
+                    losses = {k: v.item() / counts[k] for k, v in sums.items()}  # the one host sync per interval
+                    if trainer.step > logged:
+                        buffer.add(losses | {"lr": trainer.lr()}, step=trainer.step)
+                    bar.set_postfix({k.split("/")[1]: f"{v:.3f}" for k, v in losses.items()})
+                    sums, counts = {}, {}
+                if trainer.step % cfg.train.checkpoint_every == 0 or trainer.step == last:
+                    buffer.flush()  # before the checkpoint: a resume from it finds every step up to it logged
+                    elapsed = seconds_before + time.perf_counter() - start
+                    checkpoint.save(trainer.state_dict({"mlflow_run_id": mlflow_run_id or "", "dataset": dataset_source,
+                                                        "train_seconds": elapsed}), ckpt_path)
+        except BaseException:
+            with contextlib.suppress(Exception):  # the losses up to a failure are what its diagnosis reads
+                buffer.flush()
+            raise
         bar.close()
         losses_fn = getattr(trainer, "losses_fn", None)
         if losses_fn is not None and trainer.step > (int(state["step"]) if state is not None else 0):

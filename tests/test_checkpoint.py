@@ -208,3 +208,75 @@ def test_a_run_killed_before_its_first_checkpoint_starts_again_in_its_run_loggin
         steps = [m.step for m in client.get_metric_history(result.mlflow_run_id, key)]
         assert len(steps) == len(set(steps)), (key, steps)
     assert sorted(m.step for m in client.get_metric_history(result.mlflow_run_id, "lr")) == [2, 4, 6, 8]
+
+
+def test_a_run_killed_between_checkpoints_loses_only_unsent_losses_and_its_resume_logs_each_step_once(
+        tmp_path, umaze_dataset_path, monkeypatch):
+    """Losses go to MLflow in one call per checkpoint: a SIGKILLed worker loses the ones gathered since
+    its last checkpoint, and the resumed run computes and logs exactly those, so no step is missing
+    or logged twice."""
+    from mdd import tracking
+    from mdd.train import Trainer
+
+    task = get_task("maze2d-umaze")
+    ds = storage.load(umaze_dataset_path)
+    schedule = Schedule.parse("2x10,4x21")
+    cfg = lambda: resolve("smoke", overrides={"train.steps": 12, "train.checkpoint_every": 4, "train.log_every": 1})
+    run_dir, experiment = tmp_path / "run", f"between-{tmp_path.name}"
+    real_step, real_flush = Trainer.train_step, tracking.MetricBuffer.flush
+    batches = []
+
+    def counted_flush(self):
+        batches.append(len(self.pending))
+        real_flush(self)
+
+    def killed_at_step_7(self):
+        if self.step == 7:
+            # SIGKILL: nothing runs after it, so the losses of steps 5-7 are never sent
+            monkeypatch.setattr(tracking.MetricBuffer, "flush", lambda buffer: buffer.pending.clear())
+            raise KeyboardInterrupt
+        return real_step(self)
+
+    monkeypatch.setattr(tracking.MetricBuffer, "flush", counted_flush)
+    monkeypatch.setattr(Trainer, "train_step", killed_at_step_7)
+    with pytest.raises(KeyboardInterrupt):
+        train(task, schedule, cfg(), ds, run_dir, progress=False, experiment=experiment)
+    assert checkpoint.load(run_dir / checkpoint.NAME)["step"] == 4
+    assert batches == [16]  # steps 1-4, four metrics each, in one call
+    monkeypatch.setattr(tracking.MetricBuffer, "flush", real_flush)
+    monkeypatch.setattr(Trainer, "train_step", real_step)
+    result = train(task, schedule, cfg(), ds, run_dir, resume=True, progress=False, experiment=experiment)
+
+    client = tracking.client()
+    for key in ("lr", "loss/planner", "loss/critic", "loss/invdyn"):
+        steps = sorted(m.step for m in client.get_metric_history(result.mlflow_run_id, key))
+        assert steps == list(range(1, 13)), (key, steps)
+
+
+def test_a_metric_buffer_sends_what_waited_its_interval_and_the_rest_when_flushed(monkeypatch):
+    from mdd import tracking
+
+    sent = []
+
+    class Client:
+        def log_batch(self, run_id, metrics):
+            sent.append((run_id, [(m.key, m.value, m.step) for m in metrics]))
+
+    monkeypatch.setattr(tracking, "client", lambda: Client())
+    now = [0.0]
+    buffer = tracking.MetricBuffer(tracking.Tracker("run"), seconds=10.0, clock=lambda: now[0])
+    buffer.add({"loss": 1.0}, step=1)
+    now[0] = 9.0
+    buffer.add({"loss": 0.5}, step=2)
+    assert sent == []
+    now[0] = 10.5
+    buffer.add({"loss": 0.25}, step=3)  # the first has waited 10.5 s: all three go in one call
+    assert sent == [("run", [("loss", 1.0, 1), ("loss", 0.5, 2), ("loss", 0.25, 3)])]
+    buffer.add({"loss": 0.125, "lr": 1e-4}, step=4)
+    buffer.flush()
+    buffer.flush()  # nothing left: no call
+    assert sent[1:] == [("run", [("loss", 0.125, 4), ("lr", 1e-4, 4)])]
+    off = tracking.MetricBuffer(tracking.Tracker(None))
+    off.add({"loss": 1.0}, step=1)
+    off.flush()
+    assert len(sent) == 2 and off.pending == []

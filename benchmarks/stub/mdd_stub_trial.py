@@ -98,6 +98,9 @@ def train(task, schedule, cfg, dataset, run_dir, resume=False, profile="", datas
         if not reopened or tracker.last_step("params/planner") < 0:
             tracker.metrics({"params/planner": 1.0e6, "params/critic": 2.0e5, "params/invdyn": 3.0e5}, step=0)
         every = sorted({cfg.train.log_every, cfg.train.checkpoint_every})
+        # as train logs its losses: gathered and sent before each checkpoint where the checkout can
+        # (tracking.MetricBuffer), one call a log step in a baseline checkout that predates it
+        buffer = tracking.MetricBuffer(tracker) if hasattr(tracking, "MetricBuffer") else None
         while step < last:
             nxt = min([last] + [(step // e + 1) * e for e in every])
             time.sleep((nxt - step) * per_step)
@@ -105,9 +108,12 @@ def train(task, schedule, cfg, dataset, run_dir, resume=False, profile="", datas
             step = nxt
             if (step % cfg.train.log_every == 0 or step == last) and step > logged:
                 decay = 1.0 / (1.0 + step / 1000)
-                tracker.metrics({"loss/planner": 0.5 * decay, "loss/critic": 0.2 * decay,
-                                 "loss/invdyn": 0.3 * decay, "lr": cfg.planner.lr}, step=step)
+                losses = {"loss/planner": 0.5 * decay, "loss/critic": 0.2 * decay,
+                          "loss/invdyn": 0.3 * decay, "lr": cfg.planner.lr}
+                (buffer.add if buffer else tracker.metrics)(losses, step=step)
             if step % cfg.train.checkpoint_every == 0 or step == last:
+                if buffer:
+                    buffer.flush()
                 checkpoint.save({"step": step, "mlflow_run_id": tracker.run_id or "", "task": task.name,
                                  "schedule": str(schedule), "jumps": list(schedule.jumps)}, ckpt)
         tracker.metrics({"time/train_seconds": slept}, step=step)
