@@ -8,6 +8,7 @@ import pytest
 
 from mdd.cli import resolve_dataset, sweep_main
 from mdd.data.defaults import DatasetRef
+from mdd.sweep import results
 from mdd.sweep.results import ranked
 from mdd.sweep.runner import SweepOptions, run_sweep
 from mdd.sweep.space import space_for
@@ -32,8 +33,15 @@ def states(study):
 
 
 @pytest.mark.slow
-def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path):
+def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path, monkeypatch):
+    from mdd.sweep import runner
+
+    warmed = []
+    monkeypatch.setattr(runner, "warm_interval", lambda scores: warmed.append(scores) or results.warm_interval(scores))
     study = run_sweep(options(tmp_path, 3), ensure, echo=lambda s: None)
+    # each trial's interval computed as it finished (the ranking at the end then only looks them up)
+    assert sorted(json.dumps(w, sort_keys=True) for w in warmed) == sorted(
+        json.dumps(t.user_attrs["scores"], sort_keys=True) for t in study.trials if t.state.name == "COMPLETE")
     trials = study.trials
     assert trials[0].user_attrs["reference"] == "DV" and trials[0].user_attrs["schedule"] == "15x31"
     finished = [t for t in trials if t.state.name in ("COMPLETE", "PRUNED")]
@@ -51,6 +59,22 @@ def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path):
     # Every trial trained in its own directory with a checkpoint per task and seed.
     for t in finished:
         assert (tmp_path / "sweep" / "trials" / f"{t.number:04d}" / "maze2d-umaze" / "seed0" / "checkpoint.pt").exists()
+
+
+def test_an_interval_is_computed_once_per_set_of_scores_and_the_same_as_computed_afresh():
+    import numpy as np
+
+    scores = {"a": {"normalized": list(np.random.default_rng(1).normal(50, 10, 20))},
+              "b": {"normalized": list(np.random.default_rng(2).normal(70, 10, 20))}}
+    results._bootstrap.cache_clear()
+    results.warm_interval(scores)
+    first = results._bootstrap.cache_info()
+    again = results._interval(scores)
+    assert results._bootstrap.cache_info().misses == first.misses == 1
+    results._bootstrap.cache_clear()
+    assert results._interval(scores) == again and again[0] < 60 < again[1]
+    results.warm_interval({"a": {"normalized": [float("nan")] * 3}})  # never raises; the ranking would report it
+    assert results._interval({"a": {"normalized": [1.0]}}) is None
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@ time left, and the lines the driver prints while trials run."""
 
 from __future__ import annotations
 
+import functools
 import time
 
 import optuna
@@ -102,15 +103,33 @@ def _interval(scores: dict[str, dict]) -> tuple[float, float] | None:
     per_task = [s.get("normalized") for s in scores.values()]
     if not per_task or not all(per_task) or min(len(v) for v in per_task) < 2:
         return None
+    n = min(len(v) for v in per_task)
+    return _bootstrap(tuple(tuple(float(x) for x in v[:n]) for v in per_task))
+
+
+@functools.lru_cache(maxsize=4096)
+def _bootstrap(per_task: tuple[tuple[float, ...], ...]) -> tuple[float, float]:
+    """Remembered: a sweep ranks its trials twice at its end (its MLflow run's summary, the printed
+    table) at about 80 ms a trial, and ``warm_interval`` computes each one's as it finishes."""
     import numpy as np
     from rliable import library as rly
     from rliable import metrics
 
-    n = min(len(v) for v in per_task)
-    matrix = np.stack([np.asarray(v[:n], float) for v in per_task], axis=1)
+    matrix = np.asarray(per_task, float).T
     np.random.seed(0)  # rliable draws from numpy's global generator
     _, ci = rly.get_interval_estimates({"t": matrix}, lambda x: np.array([metrics.aggregate_mean(x)]), reps=2000)
     return float(ci["t"][0][0]), float(ci["t"][1][0])
+
+
+def warm_interval(scores: dict[str, dict] | None) -> None:
+    """Compute (and remember) a finished trial's interval now, so that the ranking at the sweep's end
+    does not compute every trial's at once (45 trials: 3.4 s of the driver's tail). Never fails a
+    sweep: an interval that cannot be computed fails the ranking, where it is reported."""
+    if scores:
+        try:
+            _interval(scores)
+        except Exception:
+            pass
 
 
 def failed_trials(study: optuna.Study) -> list[tuple[int, str, str]]:

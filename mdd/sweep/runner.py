@@ -37,7 +37,8 @@ from mdd.sweep import prewarm
 from mdd.sweep.lease import Lease
 from mdd.sweep.space import ConstraintViolation, SearchSpace
 from mdd.sweep.study_storage import open_storage
-from mdd.sweep.results import Heartbeat, counted_trials, expected_remaining, format_table, ranked, verdict
+from mdd.sweep.results import (Heartbeat, counted_trials, expected_remaining, format_table, ranked, verdict,
+                                warm_interval)
 from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
 from mdd.sweep.workers import (PENDING_TIMEOUT, RayCluster, RayExecutor, WorkerLost, start_workers,
                                 trial_device)
@@ -430,6 +431,7 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
     tasks = [t.name for t in opts.domain_tasks()]
     resamples = 0
     heartbeat = Heartbeat(echo, paired=space.pruner == "wilcoxon")
+    finished: list = []
     while True:
         while len(counted_trials(study)) + len(running) < opts.trials and len(running) < executor.slots:
             trial = study.ask()
@@ -472,6 +474,9 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             reporter.trials[trial.number] = trial
             running[trial.number] = (trial, str(schedule), time.perf_counter())
             executor.submit(spec)
+        for scores in finished:  # after the next trials are handed out, while they run
+            warm_interval(scores)
+        finished = []
         if not running:
             if executor.slots < 1 and len(counted_trials(study)) < opts.trials:
                 echo("no worker could be placed on the cluster: the sweep stops here with its trials recorded "
@@ -481,6 +486,8 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
         for number, outcome in results:
             trial, schedule, _ = running.pop(number)
             _record(study, trial, schedule, outcome, echo)
+            if isinstance(outcome, TrialResult) and not outcome.pruned:  # what the ranking shows
+                finished.append(outcome.scores)
             _echo_best(study, echo)
             now = time.perf_counter()
             echo(expected_remaining(study, opts.trials, opts.workers, [now - r[2] for r in running.values()]))
