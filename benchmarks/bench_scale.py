@@ -183,8 +183,15 @@ class Bench:
         peak.start()
         start = time.time()
         with open(run_dir / "driver.log", "wb") as out:
-            proc = subprocess.run(["/usr/bin/time", "-f", "%e %U %S %M", "-o", str(timing), *cmd], cwd=run_dir,
-                                  env=full_env, stdout=out, stderr=subprocess.STDOUT, timeout=3600)
+            # its own session, so that a stopped benchmark (timeout, SIGTERM, ^C) stops the driver under
+            # /usr/bin/time too, not /usr/bin/time alone
+            proc = subprocess.Popen(["/usr/bin/time", "-f", "%e %U %S %M", "-o", str(timing), *cmd], cwd=run_dir,
+                                    env=full_env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+            try:
+                proc.wait(timeout=3600)
+            finally:
+                for pid in session_pids(proc.pid):
+                    _kill(pid)
         end = time.time()
         worker_mb = peak.stop()
         for p in self.drill.procs[head_procs:]:  # this run's Ray head and everything under it
