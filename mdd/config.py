@@ -92,7 +92,7 @@ class TrainConfig:
     precision: str = "auto"  # "auto" (bf16 on AMX/AVX-512-bf16 CPUs and CUDA, else fp32), "fp32", "bf16"
     compile: bool = True  # torch.compile the networks (falls back to eager where inductor cannot build)
     keep_freed_memory: bool = True  # glibc keeps freed heap pages for the next step (accel.keep_freed_memory)
-    log_every: int = 1000
+    log_every: int = 1000  # steps between logged losses (sent to MLflow before each checkpoint, or after 10 s)
     checkpoint_every: int = 50_000
 
 
