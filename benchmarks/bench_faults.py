@@ -179,11 +179,11 @@ class FaultRun:
         import optuna
         from mlflow.tracking import MlflowClient
 
-        from mdd.sweep.results import format_table, ranked
+        from mdd.sweep.results import format_table, proposal_only, ranked
 
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         study = optuna.load_study(study_name="mdd-maze2d", storage=self.storage)
-        trials = [t for t in study.trials if "constraint" not in t.user_attrs]
+        trials = [t for t in study.trials if not proposal_only(t)]
         done = [t for t in trials if t.state.name in ("COMPLETE", "PRUNED")]
         # A trial folder's work is finished once; interrupted trials hand theirs to a re-enqueued trial.
         by_dir = Counter(t.user_attrs["work_dir"] for t in done if t.user_attrs.get("work_dir"))
@@ -232,7 +232,7 @@ class FaultRun:
             "trials": len(done), "trials_asked": self.args.trials,
             "kills": sum(e["what"] in ("SIGKILL worker", "kill -9 driver") for e in self.events),
             "worker_kills": sum(e["what"] == "SIGKILL worker" for e in self.events),
-            "duplicates_reused": sum("duplicate_of" in t.user_attrs for t in done),
+            "duplicates_reused": sum("duplicate_of" in t.user_attrs for t in study.trials),
             "restarts": sum(e["what"] in ("mlflow server started", "postgresql started") for e in self.events),
             "lost": max(0, self.args.trials - len(done)) + len(failed) + len(unfinished_dirs),
             "repeated": repeated,

@@ -240,10 +240,13 @@ class Bench:
     def _mdd_counts(storage: str) -> dict:
         import optuna
 
+        from mdd.sweep.results import proposal_only  # a baseline's repeats were COMPLETE: left out as well
+
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         study = optuna.load_study(study_name="mdd-maze2d", storage=storage)
-        states = [t.state.name for t in study.trials if "constraint" not in t.user_attrs]
+        states = [t.state.name for t in study.trials if not proposal_only(t)]
         return {"complete": states.count("COMPLETE"), "pruned": states.count("PRUNED"),
+                "repeats": sum("duplicate_of" in t.user_attrs for t in study.trials),
                 "failed": states.count("FAIL"), "other": len(states) - sum(map(states.count, ("COMPLETE", "PRUNED", "FAIL")))}
 
 

@@ -355,7 +355,8 @@ def counts(storage: str, tracking: str) -> dict:
     study = optuna.load_study(study_name="mdd-maze2d", storage=storage)
     trials: dict[str, int] = {}
     for t in study.trials:
-        key = "RESAMPLED" if "constraint" in t.user_attrs else t.state.name
+        key = ("RESAMPLED" if "constraint" in t.user_attrs else "REPEATED" if "duplicate_of" in t.user_attrs
+               else t.state.name)
         trials[key] = trials.get(key, 0) + 1
     client = MlflowClient(tracking_uri=tracking)
     runs: dict[str, int] = {}
@@ -458,9 +459,11 @@ def run(args) -> dict:
         check(proc.returncode == 0 and "rank  schedule" in text, f"the sweep exits 0 with its table (exit {proc.returncode})")
         import optuna
 
+        from mdd.sweep.results import proposal_only
+
         study = optuna.load_study(study_name="mdd-maze2d", storage=f"{pg}/optuna")
         # resampled ones never train; an interrupted one (its worker lost, its node unfit) ran on as a new number
-        counted = [t for t in study.trials if "constraint" not in t.user_attrs and "interrupted" not in t.user_attrs]
+        counted = [t for t in study.trials if not proposal_only(t) and "interrupted" not in t.user_attrs]
         states = [t.state.name for t in counted]
         schedules = [t.user_attrs.get("schedule") for t in counted]
         check(states == ["COMPLETE"] * TRIALS and len(set(schedules)) == TRIALS,

@@ -331,7 +331,8 @@ def eval_main(argv: list[str] | None = None) -> int:
 def sweep_main(argv: list[str] | None = None) -> int:
     parser = _Parser(prog="mdd-sweep", description="Search piecewise jump schedules for a domain with Optuna on Ray.")
     parser.add_argument("domain", help=f"a registered domain: {_domains()}")
-    parser.add_argument("--trials", type=int, default=20, help="trials in the study, references included")
+    parser.add_argument("--trials", type=int, default=20, help="schedules to train, references included (a schedule proposed again is not trained twice "
+                        "and not counted)")
     parser.add_argument("--workers", type=int, default=1, help="trials run concurrently")
     parser.add_argument("--seeds", type=int, default=1, help="training seeds per trial")
     parser.add_argument("--profile", default=None, choices=_profiles(), help="training profile (default: the search space's)")

@@ -197,15 +197,14 @@ def test_four_workers_on_the_local_sqlite_defaults_lose_nothing(tmp_path, monkey
     assert code == 0, out[-3000:]
     meta = json.loads((tmp_path / "s" / "sweep.json").read_text())
     study = optuna.load_study(study_name=meta["study_name"], storage=meta["storage"])
-    counted = [t for t in study.trials if "constraint" not in t.user_attrs]
+    counted = results.counted_trials(study)
     assert len(counted) == 6 and all(t.state.name in ("COMPLETE", "PRUNED") for t in counted)
     assert "database is locked" not in out
     from mdd import tracking
 
     c = tracking.client()
     runs = c.search_runs([c.get_experiment_by_name("mdd-sweep").experiment_id], max_results=1000)
-    trained = [t for t in counted if "duplicate_of" not in t.user_attrs]
-    for t in trained:
+    for t in counted:
         mine = [r for r in runs if r.data.tags.get("mdd.trial") == str(t.number)]
         assert sum(r.data.tags.get("mdd.kind") == "trial" for r in mine) == 1, t.number
         assert sum(bool(r.data.tags.get("mdd.task")) for r in mine) == 1, t.number

@@ -44,8 +44,8 @@ def test_sweep_enqueues_the_reference_and_ranks_against_it(tmp_path, monkeypatch
         json.dumps(t.user_attrs["scores"], sort_keys=True) for t in study.trials if t.state.name == "COMPLETE")
     trials = study.trials
     assert trials[0].user_attrs["reference"] == "DV" and trials[0].user_attrs["schedule"] == "15x31"
-    finished = [t for t in trials if t.state.name in ("COMPLETE", "PRUNED")]
-    assert len(finished) == 3
+    finished = results.counted_trials(study)  # a schedule proposed twice is trained once, counted once
+    assert len(finished) == 3 and len({t.user_attrs["schedule"] for t in finished}) == 3
     rows = ranked(study)
     dv = next(r for r in rows if r["reference"] == "DV")
     assert dv["vs_dv"] == 0.0
@@ -243,15 +243,23 @@ def test_sweep_on_local_ray_with_two_workers(tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.slow
-def test_a_schedule_measured_before_is_not_trained_again(tmp_path):
-    opts = options(tmp_path, 3)
+@pytest.mark.parametrize("workers,seen", [(1, "repeats trial 0 ("), (2, "repeats trial 0 (running)")])
+def test_a_schedule_measured_or_running_is_not_trained_again_nor_counted(tmp_path, monkeypatch, workers, seen):
+    from mdd.sweep import runner
+
+    monkeypatch.setattr(runner, "MAX_REPEATS", 4)
+    opts = options(tmp_path, 3, workers=workers)
     opts.space = opts.space.with_overrides(min_segments=1, max_segments=1, jump_low=15, jump_high=15, span_min=None)
     lines = []
     study = run_sweep(opts, ensure, echo=lines.append)  # only 15x31 exists in this space
-    dupes = [t for t in study.trials if "duplicate_of" in t.user_attrs]
-    assert len(dupes) == 2 and all(t.value == study.trials[0].value for t in dupes)
-    assert sum("duplicate of trial 0" in line for line in lines) == 2
+    assert [t.number for t in results.counted_trials(study)] == [0]
+    repeats = [t for t in study.trials if "duplicate_of" in t.user_attrs]
+    assert len(repeats) == 4 and all(t.state.name == "PRUNED" and t.user_attrs["duplicate_of"] == 0 for t in repeats)
+    assert sum(seen in line and "not trained, not counted" in line for line in lines) == 4
+    assert sum("the space looks exhausted, the sweep ends with 1 of 3 trials" in line for line in lines) == 1
     assert not (tmp_path / "sweep" / "trials" / "0001").exists()
+    assert [r["schedule"] for r in ranked(study)] == ["15x31"]
+    assert results.trial_seconds(study) == [study.trials[0].user_attrs["seconds"]]
 
 
 def test_heartbeat_names_running_trials_and_their_rungs():

@@ -65,8 +65,10 @@ def load(path: Path) -> SweepResult:
     tasks = settings.get("tasks") or [t.name for t in domain_tasks(meta["domain"])]
     counts: dict[str, int] = {}
     for t in study.get_trials(deepcopy=False):
-        if "constraint" not in t.user_attrs:  # resampled proposals were never trained
-            counts[t.state.name.lower()] = counts.get(t.state.name.lower(), 0) + 1
+        # resampled proposals were never trained; a repeated schedule was measured once, by another trial
+        state = "repeated" if "duplicate_of" in t.user_attrs else t.state.name.lower()
+        if "constraint" not in t.user_attrs:
+            counts[state] = counts.get(state, 0) + 1
     rows = [{k: v for k, v in r.items() if k != "scores"} for r in ranked(study)]
     for r in rows:
         r["ci"] = list(r["ci"]) if r["ci"] else None

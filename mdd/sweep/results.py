@@ -9,13 +9,18 @@ import time
 import optuna
 
 
+def proposal_only(t: optuna.trial.FrozenTrial) -> bool:
+    """A proposal never trained: it broke the space's constraints, or repeated a measured schedule."""
+    return "constraint" in t.user_attrs or "duplicate_of" in t.user_attrs
+
+
 def counted_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
     """Trials that count towards --trials: complete, pruned by the pruner, or failed on their own."""
     out = []
     for t in study.get_trials(deepcopy=False):
-        if t.state == optuna.trial.TrialState.COMPLETE:
-            out.append(t)
-        elif t.state == optuna.trial.TrialState.PRUNED and "constraint" not in t.user_attrs:
+        if proposal_only(t):
+            continue
+        if t.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED):
             out.append(t)
         elif t.state == optuna.trial.TrialState.FAIL and "interrupted" not in t.user_attrs:
             out.append(t)
@@ -23,9 +28,9 @@ def counted_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
 
 
 def trial_seconds(study: optuna.Study, finished: list | None = None) -> list[float]:
-    """Wall times of the trials this study trained (duplicates and resampled schedules cost nothing)."""
+    """Wall times of the trials this study trained (repeated and resampled schedules cost nothing)."""
     return [float(t.user_attrs["seconds"]) for t in (counted_trials(study) if finished is None else finished)
-            if "seconds" in t.user_attrs and "duplicate_of" not in t.user_attrs]
+            if "seconds" in t.user_attrs and not proposal_only(t)]
 
 
 def expected_remaining(study: optuna.Study, trials: int, workers: int, running: list[float] = ()) -> str:

@@ -37,8 +37,8 @@ from mdd.sweep import prewarm
 from mdd.sweep.lease import Lease
 from mdd.sweep.space import ConstraintViolation, SearchSpace
 from mdd.sweep.study_storage import open_storage
-from mdd.sweep.results import (Heartbeat, counted_trials, expected_remaining, format_table, ranked, verdict,
-                                warm_interval)
+from mdd.sweep.results import (Heartbeat, counted_trials, expected_remaining, format_table, proposal_only, ranked,
+                                verdict, warm_interval)
 from mdd.sweep.trial import TrialResult, TrialSpec, run_trial
 from mdd.sweep.workers import (PENDING_TIMEOUT, RayCluster, RayExecutor, WorkerLost, start_workers,
                                 trial_device)
@@ -47,6 +47,7 @@ from mdd.tasks import domain_tasks
 SWEEP_FILE = "sweep.json"
 MARKER_FILE = ".sweep"  # in the trial root: the sweep's id
 MAX_RESAMPLES = 200  # consecutive constraint violations before the space is declared impossible
+MAX_REPEATS = 100  # consecutive proposals of measured schedules before the space is taken as exhausted
 MAX_REQUEUES = 2  # times a schedule whose worker was lost (its retries spent) is enqueued again
 
 
@@ -429,11 +430,12 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
            profile_cfg, work_root: Path, sweep_id: str) -> None:
     """Keep ``opts.workers`` trials in flight until ``opts.trials`` have finished."""
     tasks = [t.name for t in opts.domain_tasks()]
-    resamples = 0
+    resamples = repeats = 0
     heartbeat = Heartbeat(echo, paired=space.pruner == "wilcoxon")
     finished: list = []
     while True:
-        while len(counted_trials(study)) + len(running) < opts.trials and len(running) < executor.slots:
+        while (repeats < MAX_REPEATS and len(counted_trials(study)) + len(running) < opts.trials
+               and len(running) < executor.slots):
             trial = study.ask()
             try:
                 # References (DV, the paper's MDD) are trained whatever the space's constraints say.
@@ -454,14 +456,23 @@ def _drive(study, space, opts, executor, reporter, running, datasets, overrides,
             resamples = 0
             trial.set_user_attr("schedule", str(schedule))
             done = _completed_schedule(study, str(schedule))
-            if done is not None and "resume_dir" not in trial.user_attrs:
-                # Parameters differ but the schedule was already measured: reuse, don't retrain.
-                trial.set_user_attr("duplicate_of", done.number)
-                for key in ("scores", "se"):
-                    trial.set_user_attr(key, done.user_attrs.get(key))
-                study.tell(trial, done.value)
-                echo(f"trial {trial.number:>3} {str(schedule):<24} duplicate of trial {done.number}: {done.value:6.1f}")
+            twin = next((n for n, r in running.items() if r[1] == str(schedule)), None)
+            if (done is not None or twin is not None) and "resume_dir" not in trial.user_attrs:
+                # Measured already, or being measured (TPE proposes a good schedule again): not trained and
+                # not counted in --trials, which counts schedules trained. Pruned, so that TPE, which reads
+                # a pruned trial as a poor one, turns to schedules not yet measured; the measured one keeps
+                # its score.
+                trial.set_user_attr("duplicate_of", done.number if done is not None else twin)
+                study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+                echo(f"trial {trial.number:>3} {str(schedule):<24} repeats trial "
+                     + (f"{done.number} ({done.value:.1f})" if done is not None else f"{twin} (running)")
+                     + ": not trained, not counted")
+                repeats += 1
+                if repeats >= MAX_REPEATS:
+                    echo(f"{MAX_REPEATS} proposals in a row repeated measured schedules: the space looks exhausted, "
+                         f"the sweep ends with {len(counted_trials(study)) + len(running)} of {opts.trials} trials")
                 continue
+            repeats = 0
             work_dir = trial.user_attrs.get("resume_dir") or str(work_root / f"{trial.number:04d}")
             trial.set_user_attr("work_dir", work_dir)
             spec = TrialSpec(number=trial.number, schedule=str(schedule), tasks=tasks, datasets=datasets,
@@ -548,8 +559,9 @@ def _summary_metrics(study, parent, domain: str) -> None:
     trials = study.get_trials(deepcopy=False)
     best, dv = rows[0], next((r for r in rows if r["reference"] == "DV"), None)
     metrics = {"best/score": best["score"], "best/se": best["se"], "trials/complete": len(rows),
-               "trials/pruned": sum(t.state == optuna.trial.TrialState.PRUNED and "constraint" not in t.user_attrs
+               "trials/pruned": sum(t.state == optuna.trial.TrialState.PRUNED and not proposal_only(t)
                                     for t in trials),
+               "trials/repeats": sum("duplicate_of" in t.user_attrs for t in trials),
                "trials/failed": sum(t.state == optuna.trial.TrialState.FAIL and "interrupted" not in t.user_attrs
                                     for t in trials)}
     for name, row in (("best", best), ("dv", dv)):
