@@ -141,11 +141,7 @@ class Tracker:
 
     def metrics(self, values: dict[str, float], step: int | None = None) -> None:
         if self.run_id:
-            from mlflow.entities import Metric
-
-            now = int(time.time() * 1000)
-            _retrying(client().log_batch, self.run_id,
-                      metrics=[Metric(k, float(v), now, step or 0) for k, v in values.items()])
+            _retrying(client().log_batch, self.run_id, metrics=_metric_list(values, step or 0))
 
     def last_step(self, key: str) -> int:
         """The highest step at which ``key`` was logged to this run (-1 if never, or tracking off)."""
@@ -163,6 +159,14 @@ class Tracker:
     def artifact(self, path: str, artifact_path: str | None = None) -> None:
         if self.run_id:
             _retrying(client().log_artifact, self.run_id, path, artifact_path)
+
+
+def _metric_list(values: dict[str, float], step: int) -> list:
+    """MLflow's Metric objects for ``values`` at ``step``, stamped now."""
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    return [Metric(k, float(v), now, step) for k, v in values.items()]
 
 
 class MetricBuffer:
@@ -184,10 +188,7 @@ class MetricBuffer:
     def add(self, values: dict[str, float], step: int) -> None:
         if not self.tracker.run_id:
             return
-        from mlflow.entities import Metric
-
-        now = int(time.time() * 1000)
-        self.pending += [Metric(k, float(v), now, step) for k, v in values.items()]
+        self.pending += _metric_list(values, step)
         if self.since is None:
             self.since = self.clock()
         if self.clock() - self.since >= self.seconds or len(self.pending) >= self.BATCH:

@@ -315,11 +315,17 @@ def test_the_expected_remaining_time_comes_from_the_measured_trials():
 
     study = optuna.create_study(direction="maximize")
     assert expected_remaining(study, 8, 2) == "    0 of 8 trials done"
-    for seconds, attrs in ((100.0, {}), (300.0, {}), (5.0, {"duplicate_of": 0})):  # a duplicate costs nothing
+    for seconds in (100.0, 300.0, 200.0):
         trial = study.ask()
-        for k, v in {"seconds": seconds, **attrs}.items():
-            trial.set_user_attr(k, v)
+        trial.set_user_attr("seconds", seconds)
         study.tell(trial, 1.0)
+    repeat = study.ask()  # a schedule proposed again: not trained, neither counted nor timed
+    repeat.set_user_attr("duplicate_of", 0)
+    study.tell(repeat, state=optuna.trial.TrialState.PRUNED)
+    legacy = study.ask()  # as a study of an older mdd holds a repeat: complete, with its own seconds
+    for k, v in {"seconds": 5.0, "duplicate_of": 0}.items():
+        legacy.set_user_attr(k, v)
+    study.tell(legacy, 1.0)
     # 5 left on 2 workers: 3 rounds of the 200 s mean
     assert expected_remaining(study, 8, 2) == "    3 of 8 trials done; about 10 min left (200 s per trial measured, 2 workers)"
     assert expected_remaining(study, 4, 1).endswith("about 3 min left (200 s per trial measured, 1 worker)")
