@@ -258,6 +258,23 @@ def test_a_domains_score_figure_keeps_to_the_tasks_its_whole_group_has(tmp_path,
     assert any(r.startswith("MDD") for r in rows) and any(r.startswith("DV") for r in rows)
 
 
+def test_a_score_figure_labels_bc_with_the_steps_bc_trained_not_the_planners(tmp_path, monkeypatch):
+    """BC is the floor of the 100-step planner rows, but trained 20000 steps itself: its bar says so."""
+    from mdd.report import build, figures
+
+    def rec(run, method, schedule, steps):
+        return {**_record(run, 50.0, recipe=3, schedule=schedule), "method": method, "id": f"{run}@{steps}",
+                "steps": steps, "planned_steps": steps}
+
+    records = [rec("dv", "mdd", "15x31", 100), rec("mdd", "mdd", "5x10,20x21", 100), rec("bc", "bc", "", 20000)]
+    ms = tables.measurements(records)
+    drawn = []
+    monkeypatch.setattr(figures, "score_intervals", lambda scores, path, title, **kw: drawn.append(sorted(scores)) or [])
+    monkeypatch.setattr(figures, "schedule_diagram", lambda *a, **kw: [])
+    build._figures(ms, tables.build_table1(ms), tables.build_table2(ms), tmp_path, [])
+    assert ["BC (20000 steps)", "DV (100 steps)", "MDD (100 steps)"] in drawn
+
+
 def test_the_schedule_figure_falls_back_to_another_groups_best_where_the_dv_groups_has_none(tmp_path, monkeypatch):
     from mdd.report import build, figures
 

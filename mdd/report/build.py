@@ -86,7 +86,7 @@ def _figures(measured: list[tables.Measurement], t1: tables.Table, t2: dict[str,
             if all(scores.values()):
                 shown.append((row, scores))
         if shown:
-            labels, shared = tables.row_labels([(row.method, row.group) for row, _ in shown])
+            labels, shared = tables.row_labels([(row.method, row.label_note) for row, _ in shown])
             unit = "training seeds" if by_seed else "episodes"
             out += figures.score_intervals(dict(zip(labels, (scores for _, scores in shown))), work / f"scores-{domain}",
                                            f"{domain} ({', '.join(common)}; runs = {unit})" + (f"\n{shared}" if shared else ""))

@@ -219,7 +219,7 @@ def figure_rows(t: tables.Table, ms: list[tables.Measurement]) -> tuple[dict[str
     by_id = {m.run_id: m for m in ms}
     tasks = [c for c in t.columns if not c.endswith(" avg")]
     rows = tables.distinct_runs(t.rows, tasks)
-    labels, shared = tables.row_labels([(row.method, row.group) for row in rows])
+    labels, shared = tables.row_labels([(row.method, row.label_note) for row in rows])
     return {label: {c: [by_id[rid].mean for rid in row.cells[c].run_ids] for c in tasks}
             for label, row in zip(labels, rows)}, shared
 

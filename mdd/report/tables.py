@@ -68,6 +68,12 @@ class Row:
     note: str = ""  # which data and profile produced a measured row, or the citation key
     group: str = ""  # a measured row's data / profile / training length (its note's first part)
     schedules: dict[str, str] = field(default_factory=dict)  # domain -> schedule of a measured row
+    trained: str = ""  # how its runs were trained where that is not its group's (BC floors: BC's own steps)
+
+    @property
+    def label_note(self) -> str:
+        """What a figure's label says of the row: how its own runs were trained."""
+        return self.trained or self.group
 
 
 @dataclass
@@ -336,6 +342,8 @@ def _bc_row(ms: list[Measurement], key: Key, columns: list[str]) -> Row | None:
     row = _measured_row("BC", bc, columns, f"{data} data, {profile} profile, BC {'/'.join(map(str, steps))} steps "
                                            f"(the floor of the {planner_steps}-step rows above)")
     row.group = _note(key)
+    # BC trains its own steps in fp32 whatever the planners beside it do: a figure labels it so
+    row.trained = f"{data} data, {profile} profile, {'/'.join(map(str, steps))} steps; recipe {recipe or 'not recorded'}"
     return row
 
 
