@@ -342,8 +342,8 @@ def _bc_row(ms: list[Measurement], key: Key, columns: list[str]) -> Row | None:
     row = _measured_row("BC", bc, columns, f"{data} data, {profile} profile, BC {'/'.join(map(str, steps))} steps "
                                            f"(the floor of the {planner_steps}-step rows above)")
     row.group = _note(key)
-    # BC trains its own steps in fp32 whatever the planners beside it do: a figure labels it so
-    row.trained = f"{data} data, {profile} profile, {'/'.join(map(str, steps))} steps; recipe {recipe or 'not recorded'}"
+    # a figure labels BC by its own steps, not those of the planner rows it is the floor of
+    row.trained = _note((profile, data, "/".join(map(str, steps)), "", recipe, ""))
     return row
 
 
